@@ -248,6 +248,7 @@ class GripperReply(Message):
     success: bool
     message: str = ""
     state: GripperState | None = None
+    duration_s: float = 0.0  # robot time the fingers moved
 
 
 @register
@@ -294,6 +295,9 @@ class AppleDetection(Message):
     confidence: float = 0.0
     n_points: int = 0
     method: str = "robust"  # robust | thesis_baseline | oracle
+    # petiole collision cylinder: vertical (world +z), from the sphere's top point upward
+    petiole_length_m: float = 0.0
+    petiole_radius_m: float = 0.0
 
 
 @register
@@ -473,6 +477,15 @@ class HarvestAttempt(Message):
     true_centre_world_m: np.ndarray | None = array_field("<f8", (3,), default=None)
     position_error_m: float | None = None
     message: str = ""
+    # added by the orchestrator helper (defaults keep older payloads valid)
+    robot_time_s: float = 0.0  # robot motion time of the try: executions + gripper (simulated in sim)
+    wall_time_s: float = 0.0  # compute wall time of the try, from its selection to its end
+    hard_contacts: int = 0
+    soft_contacts: int = 0
+    scene_update_ms: float = 0.0  # the scene update the apple came from
+    truth_source: str = ""  # "sim_ground_truth": true_centre/in_box are the twin's judge data; "" = none
+    in_box: bool | None = None  # judge: the twin saw this apple in the box after the try
+    true_apple_id: int | None = None  # judge: the twin's id of the apple that was tried
 
 
 @register

@@ -104,6 +104,19 @@ FINGER_Z_RANGE_M = (0.0776, 0.141)  # from the top of the gripper body to the op
 GRIPPER_OPEN_WIDTH_M = 0.1116
 GRIPPER_CLOSED_WIDTH_M = 0.0
 GRIPPER_HALF_WIDTH_R_TO_WIDTH = ((0.0, 0.1116), (0.5, 0.0665), (1.0, 0.0))  # Kortex r -> width (nonlinear)
+# [1d] full table computed from the meshes (variant A, R2U mimic), one row per Kortex r:
+# (r, q_rad, distal gap m, finger/gripper envelope half-width in y m, max fingertip z m), in gripper_base_link.
+GRIPPER_OPENING_TABLE: tuple[tuple[float, float, float, float, float], ...] = (
+    (0.0, 0.000, 0.1116, 0.0925, 0.1411),
+    (0.2, 0.162, 0.0946, 0.0775, 0.1528),
+    (0.4, 0.324, 0.0760, 0.0599, 0.1607),
+    (0.5, 0.405, 0.0665, 0.0511, 0.1630),
+    (0.6, 0.486, 0.0570, 0.0503, 0.1643),
+    (0.8, 0.648, 0.0318, 0.0492, 0.1633),
+    (0.9, 0.729, 0.0125, 0.0486, 0.1616),
+    (1.0, 0.810, 0.0000, 0.0478, 0.1589),
+)
+FINGER_ROOT_Y_M = 0.0305  # |y| of the finger bottom joints in gripper_base_link [1d]
 GRIPPER_SPEED_RAD_S = 0.6
 GRIPPER_CLOSED_Q = 0.81  # q = 0.81 * r for right_finger_bottom_joint
 
@@ -146,15 +159,18 @@ def acceleration_limits_rad_s2() -> np.ndarray:
 
 
 def gripper_width_from_position(r: float) -> float:
-    """Kortex gripper position r in [0, 1] (0 = open) to fingertip distance, piecewise linear."""
+    """Kortex gripper position r in [0, 1] (0 = open) to fingertip distance, piecewise linear in
+    :data:`GRIPPER_OPENING_TABLE`."""
     if not 0.0 <= r <= 1.0:
         raise ValueError(f"gripper position must be in [0, 1], got {r}")
-    xs, ys = zip(*GRIPPER_HALF_WIDTH_R_TO_WIDTH, strict=True)
+    xs = [row[0] for row in GRIPPER_OPENING_TABLE]
+    ys = [row[2] for row in GRIPPER_OPENING_TABLE]
     return float(np.interp(r, xs, ys))
 
 
 def gripper_position_from_width(width_m: float) -> float:
     """Inverse of :func:`gripper_width_from_position`, clamped to the reachable widths."""
-    xs, ys = zip(*GRIPPER_HALF_WIDTH_R_TO_WIDTH, strict=True)
+    xs = [row[0] for row in GRIPPER_OPENING_TABLE]
+    ys = [row[2] for row in GRIPPER_OPENING_TABLE]
     w = min(max(width_m, GRIPPER_CLOSED_WIDTH_M), GRIPPER_OPEN_WIDTH_M)
     return float(np.interp(w, ys[::-1], xs[::-1]))

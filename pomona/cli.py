@@ -23,6 +23,7 @@ class Subcommand:
 SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand("demo", "pomona.demo", "harvest a generated orchard scene in the digital twin (the main job)"),
     Subcommand("up", "pomona.launch", "start every service as its own process and show their health"),
+    Subcommand("router", "pomona.router", "run a zenoh router in a Python process (for hosts without zenohd)"),
     Subcommand("sim", "pomona.sim.server", "run the orchard digital twin (owns the MuJoCo world)"),
     Subcommand("camera", "pomona.services.camera.service", "run the camera service (drivers: sim, realsense, replay)"),
     Subcommand("perception", "pomona.services.perception.service", "run the perception service (update_scene, apple_pose)"),

@@ -1,0 +1,356 @@
+"""``pomona bench perception``: scene-update speed and apple accuracy on held-out twin scenes.
+
+    pomona bench perception --seeds 1000-1019 --out DIR [--mode auto|model|oracle] [--weights P]
+                            [--device cpu|cuda] [--threads N] [--repeats N]
+
+For each seed the twin (``pomona sim``, started here as its own process unless ``--robot-id``
+names a running one) is reset to the generated scene, and one labelled render at the start
+pose is fetched (``ks.sim_render`` with labels) with its ground truth (``ks.sim_ground_truth``).
+The scene update then runs in this process, timed stage by stage: inference (the model, or in
+oracle mode the ground-truth labels), masks, deprojection, apples, and publish (encoding and
+putting the clouds, apple list, label image and summary on a zenoh session). Capture is
+excluded, as the issue asks. ``--mode auto`` uses the model when the shipped weights exist and
+the oracle otherwise; the JSON says which (``segmentation``).
+
+Accuracy: every estimated apple is matched to a twin apple (oracle: by id; model: the twin
+instance with the largest overlap, IoU >= 0.5) and its centre and radius errors are taken for
+both estimators on the same points: ``robust`` and ``thesis_baseline``.
+
+Writes ``DIR/perception.json`` and ``DIR/perception_errors.png`` (error CDFs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import platform
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+from pomona.common.codec import Message, decode, peek_schema
+from pomona.common.keys import KeySpace
+from pomona.common.messages import (
+    AppleList,
+    ErrorReply,
+    SceneUpdateSummary,
+    SimGroundTruth,
+    SimRenderReply,
+    SimRequest,
+)
+from pomona.common.transport import LivenessWatcher, RemoteError, TransportError, open_session, query
+from pomona.services.perception import apples as ap
+from pomona.services.perception.masks import Segmentation, as_segmentation
+from pomona.services.perception.oracle import segmentation_from_render
+from pomona.services.perception.pipeline import PerceptionConfig, SceneUpdate, run_scene_update
+
+THESIS_UPDATE_SCENE_MS = 6840.0
+STAGES = ("inference", "masks", "deprojection", "apples", "publish")
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"1000-1004,1010"`` -> [1000, 1001, 1002, 1003, 1004, 1010]."""
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        lo, sep, hi = part.partition("-")
+        try:
+            out += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
+        except ValueError:
+            raise SystemExit(f"--seeds takes numbers and ranges like 1000-1019,1030; got {part!r}") from None
+    if not out:
+        raise SystemExit("--seeds is empty")
+    return out
+
+
+def _stats(values: list[float]) -> dict[str, float | int | None]:
+    if not values:
+        return {"median": None, "p90": None, "mean": None, "n": 0}
+    a = np.asarray(values, dtype=np.float64)
+    return {"median": float(np.median(a)), "p90": float(np.percentile(a, 90)), "mean": float(a.mean()), "n": int(a.size)}
+
+
+# --------------------------------------------------------------------------- the twin over zenoh
+
+class Twin:
+    """The twin's documented queries: reset to a seed, labelled render, ground truth."""
+
+    def __init__(self, session: zenoh.Session, ks: KeySpace, timeout_s: float = 120.0) -> None:
+        self.session, self.ks, self.timeout_s = session, ks, timeout_s
+
+    def reset(self, seed: int) -> None:
+        for reply in self.session.get(self.ks.sim_reset, payload=SimRequest(action="reset", seed=seed).encode(),
+                                      timeout=self.timeout_s):
+            if reply.ok is None:
+                raise TransportError(self.ks.sim_reset, "error reply to reset")
+            payload = reply.ok.payload.to_bytes()
+            if peek_schema(payload) == ErrorReply.SCHEMA:
+                raise RemoteError(self.ks.sim_reset, decode(payload, ErrorReply))
+            return
+        raise TransportError(self.ks.sim_reset, f"no reply to reset within {self.timeout_s} s")
+
+    def render(self) -> SimRenderReply:
+        return query(self.session, self.ks.sim_render, SimRequest(action="render", with_labels=True), SimRenderReply,
+                     self.timeout_s)
+
+    def ground_truth(self) -> SimGroundTruth:
+        return query(self.session, self.ks.sim_ground_truth, SimRequest(action="ground_truth"), SimGroundTruth,
+                     self.timeout_s)
+
+
+def start_twin(robot_id: str, seed: int) -> subprocess.Popen:
+    env = dict(os.environ)
+    env.setdefault("MUJOCO_GL", "osmesa")
+    return subprocess.Popen([sys.executable, "-m", "pomona.cli", "sim", "--seed", str(seed), "--robot-id", robot_id],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+
+
+# --------------------------------------------------------------------------- one frame
+
+@dataclass
+class FrameResult:
+    seed: int
+    timings_ms: dict[str, float]
+    n_detections: int
+    n_visible: int
+    errors: list[dict[str, Any]]
+
+
+def match_instances(seg: Segmentation, truth_instance: np.ndarray, min_iou: float = 0.5) -> dict[int, int]:
+    """Predicted instance id -> twin apple id, by largest overlap with IoU >= ``min_iou``."""
+    out: dict[int, int] = {}
+    pred = seg.instance_map
+    sel = (pred >= 0) & (truth_instance >= 0)
+    if not sel.any():
+        return out
+    pairs, counts = np.unique(np.stack([pred[sel], truth_instance[sel]], axis=1), axis=0, return_counts=True)
+    p_ids, p_area = np.unique(pred[pred >= 0], return_counts=True)
+    t_ids, t_area = np.unique(truth_instance[truth_instance >= 0], return_counts=True)
+    pa, ta = dict(zip(p_ids.tolist(), p_area.tolist(), strict=True)), dict(zip(t_ids.tolist(), t_area.tolist(), strict=True))
+    best: dict[int, tuple[float, int]] = {}
+    for (p, t), inter in zip(pairs.tolist(), counts.tolist(), strict=True):
+        iou = inter / (pa[p] + ta[t] - inter)
+        if iou >= min_iou and iou > best.get(p, (0.0, -1))[0]:
+            best[p] = (iou, t)
+    return {p: t for p, (_, t) in best.items()}
+
+
+def publish_cost(session: zenoh.Session, ks: KeySpace, result: SceneUpdate) -> float:
+    """Milliseconds to encode and put what the service publishes after an update."""
+    t0 = time.perf_counter()
+    msgs: list[tuple[str, Message]] = [(ks.perception_cloud(c), cl) for c, cl in result.clouds_world.items()]
+    msgs.append((ks.perception_apples, AppleList(stamp_ns=result.stamp_ns, seq=result.frame_seq,
+                                                 apples=result.detections)))
+    msgs.append((ks.perception_labels, result.labels))
+    msgs.append((ks.perception_summary, SceneUpdateSummary(stamp_ns=result.stamp_ns, seq=result.frame_seq, success=True,
+                                                           n_apples=len(result.detections),
+                                                           points_per_class=result.points_per_class(),
+                                                           timings_ms=dict(result.timings_ms))))
+    for key, msg in msgs:
+        session.put(key, msg.encode())
+    return 1e3 * (time.perf_counter() - t0)
+
+
+def run_frame(seed: int, render: SimRenderReply, truth: SimGroundTruth, segment: Any, cfg: PerceptionConfig,
+              session: zenoh.Session, ks: KeySpace, repeats: int) -> FrameResult:
+    frame = render.frame
+    oracle = segmentation_from_render(render)
+    runs: list[dict[str, float]] = []
+    result: SceneUpdate | None = None
+    seg: Segmentation = oracle
+    for _ in range(repeats):
+        c0 = time.process_time()
+        t0 = time.perf_counter()
+        seg = oracle if segment is None else segment(frame)
+        t1 = time.perf_counter()
+        result = run_scene_update(frame, seg, cfg)
+        timings = {"inference": 1e3 * (t1 - t0), "masks": result.timings_ms["masks"],
+                   "deprojection": result.timings_ms["deprojection"],
+                   "apples": result.timings_ms["apples"] + result.timings_ms.get("labels", 0.0)}
+        timings["publish"] = publish_cost(session, ks, result)
+        timings["total_excl_capture"] = sum(timings[s] for s in STAGES)
+        timings["process_cpu"] = 1e3 * (time.process_time() - c0)  # all threads of this process
+        runs.append(timings)
+    assert result is not None
+    timings = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+    mapping = {e.instance_id: e.instance_id for e in result.estimates} if segment is None else \
+        match_instances(seg, oracle.instance_map)
+    by_id = {a.apple_id: a for a in truth.apples}
+    visible_ids, visible_px = np.unique(oracle.instance_map[oracle.instance_map >= 0], return_counts=True)
+    errors = []
+    for est in result.estimates:
+        tid = mapping.get(est.instance_id)
+        if tid is None or tid not in by_id:
+            continue
+        gt = by_id[tid]
+        row: dict[str, Any] = {"seed": seed, "apple_id": int(tid), "n_points": est.n_points,
+                               "visible_px": int(visible_px[visible_ids == tid][0]) if tid in visible_ids else 0,
+                               "true_radius_m": gt.radius_m}
+        for m, fit in est.fits_world.items():
+            row[f"{m}_centre_mm"] = 1e3 * float(np.linalg.norm(fit.centre_m - gt.centre_world_m))
+            row[f"{m}_radius_mm"] = 1e3 * abs(fit.radius_m - gt.radius_m)
+        errors.append(row)
+    n_visible = int((visible_px >= cfg.min_apple_pixels).sum())
+    return FrameResult(seed, timings, len(result.detections), n_visible, errors)
+
+
+# --------------------------------------------------------------------------- report
+
+def summarise(results: list[FrameResult], meta: dict[str, Any]) -> dict[str, Any]:
+    totals = [r.timings_ms["total_excl_capture"] for r in results]
+    per_stage = {s: _stats([r.timings_ms[s] for r in results]) for s in STAGES}
+    errors = [e for r in results for e in r.errors]
+    out: dict[str, Any] = dict(meta)
+    out["update_scene_ms"] = {**_stats(totals), "per_stage": per_stage, "capture_excluded": True,
+                              "thesis_ms": THESIS_UPDATE_SCENE_MS,
+                              "speedup_vs_thesis": THESIS_UPDATE_SCENE_MS / float(np.median(totals)) if totals else None}
+    out["update_scene_process_cpu_ms"] = _stats([r.timings_ms["process_cpu"] for r in results])
+    out["inference_ms"] = per_stage["inference"]
+    out["centre_error_mm"] = {m: _stats([e[f"{m}_centre_mm"] for e in errors]) for m in ap.METHODS}
+    out["radius_error_mm"] = {m: _stats([e[f"{m}_radius_mm"] for e in errors]) for m in ap.METHODS}
+    out["apples"] = {"matched": len(errors), "detections": sum(r.n_detections for r in results),
+                     "visible_in_truth": sum(r.n_visible for r in results)}
+    out["targets"] = {"update_scene_ms_median": 150.0, "inference_ms_median": 60.0, "centre_error_mm_median": 5.0,
+                      "radius_error_mm_median": 3.0}
+    out["frames"] = [{"seed": r.seed, "timings_ms": r.timings_ms, "n_detections": r.n_detections,
+                      "n_visible": r.n_visible} for r in results]
+    out["per_apple"] = errors
+    return out
+
+
+def plot_errors(report: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    errs = report["per_apple"]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, kind, label in ((axes[0], "centre", "centre error (mm)"), (axes[1], "radius", "radius error (mm)")):
+        for m in ap.METHODS:
+            v = np.sort([e[f"{m}_{kind}_mm"] for e in errs])
+            if v.size:
+                ax.plot(v, np.arange(1, v.size + 1) / v.size, label=m)
+        ax.axvline(5.0 if kind == "centre" else 3.0, color="grey", ls="--", lw=0.8, label="target")
+        ax.set_xscale("symlog", linthresh=1.0)
+        ax.set_xlabel(label)
+        ax.set_ylabel("fraction of apples")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(f"apple estimates on twin seeds ({report['segmentation']} segmentation, {len(errs)} apples)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------- main
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pomona bench perception", description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", default="1000-1009", help="twin seeds, e.g. 1000-1019,1030 (held out: >= 1000)")
+    p.add_argument("--out", required=True, help="output folder (perception.json, perception_errors.png)")
+    p.add_argument("--mode", choices=("auto", "model", "oracle"), default="auto")
+    p.add_argument("--weights", help="model weights; default: the shipped models/pomona_segnet.pt")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--repeats", type=int, default=3, help="timed runs per frame (the median is kept)")
+    p.add_argument("--robot-id", help="use a twin already running under this robot id instead of starting one")
+    return p
+
+
+def _segmenter(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    from pomona.services.perception.infer import DEFAULT_WEIGHTS, Segmenter
+
+    weights = Path(args.weights or os.environ.get("POMONA_SEG_WEIGHTS") or DEFAULT_WEIGHTS)
+    if args.mode == "oracle" or (args.mode == "auto" and not weights.is_file()):
+        why = "asked for" if args.mode == "oracle" else f"no weights at {weights}"
+        return None, {"segmentation": "oracle", "segmentation_note": f"twin ground-truth labels ({why})"}
+    seg = Segmenter(weights, device=args.device, num_threads=args.threads)
+
+    def segment(frame: Any) -> Segmentation:
+        return as_segmentation(seg.infer(frame.color), source="model")
+
+    return segment, {"segmentation": "model", "model": {"weights": str(seg.weights_path), "sha256": seg.sha256,
+                                                         "device": args.device, "threads": args.threads}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    seeds = parse_seeds(args.seeds)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    except ImportError:
+        pass
+    if args.repeats < 1:
+        raise SystemExit("--repeats must be >= 1")
+    load_start = os.getloadavg()[0]
+    segment, seg_meta = _segmenter(args)
+    robot_id = args.robot_id or f"bench{os.getpid()}"
+    ks = KeySpace(robot_id)
+    session = open_session()
+    twin_proc = None if args.robot_id else start_twin(robot_id, seeds[0])
+    from tqdm import tqdm
+
+    results: list[FrameResult] = []
+    try:
+        if twin_proc is not None:
+            watcher = LivenessWatcher(session, ks)
+            try:
+                watcher.wait_for(["sim"], 180.0)
+            finally:
+                watcher.undeclare()
+        twin = Twin(session, ks)
+        cfg = PerceptionConfig()
+        for seed in tqdm(seeds, desc="perception bench", unit="scene"):
+            twin.reset(seed)
+            truth = twin.ground_truth()
+            render = twin.render()
+            results.append(run_frame(seed, render, truth, segment, cfg, session, ks, args.repeats))
+    finally:
+        if twin_proc is not None:
+            twin_proc.send_signal(signal.SIGTERM)
+            try:
+                twin_proc.wait(30)
+            except subprocess.TimeoutExpired:
+                twin_proc.kill()
+        session.close()
+    meta = {
+        "benchmark": "perception", "seeds": seeds, "date_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
+                    "loadavg_1m_start_end": [load_start, os.getloadavg()[0]]},
+        "command": "pomona bench perception " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "config": {"apple_erosion_px": PerceptionConfig.apple_erosion_px, "voxel_m": PerceptionConfig.voxel_m,
+                   "baseline_shift_m": ap.BaselineConfig.shift_m}, **seg_meta,
+    }
+    report = summarise(results, meta)
+    (out_dir / "perception.json").write_text(json.dumps(report, indent=2))
+    plot_errors(report, out_dir / "perception_errors.png")
+    u, c, r = report["update_scene_ms"], report["centre_error_mm"], report["radius_error_mm"]
+    print(f"segmentation: {report['segmentation']}; frames {len(results)}; apples matched {report['apples']['matched']}")
+    print(f"update_scene (capture excluded): median {u['median']:.1f} ms, p90 {u['p90']:.1f} ms "
+          f"(thesis {THESIS_UPDATE_SCENE_MS:.0f} ms)")
+    for s in STAGES:
+        print(f"  {s:13s} median {u['per_stage'][s]['median']:.1f} ms")
+    for m in ap.METHODS:
+        print(f"{m:16s} centre error median {c[m]['median']} mm p90 {c[m]['p90']} mm; "
+              f"radius error median {r[m]['median']} mm p90 {r[m]['p90']} mm")
+    print(f"wrote {out_dir / 'perception.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

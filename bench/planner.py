@@ -1,0 +1,372 @@
+"""Planner benchmark on held-out twin scenes with oracle perception clouds.
+
+    pomona bench planner --seeds 1000-1019 --out DIR [--max-apples N]
+
+Per scene (``pomona.sim.generate.generate_scene(seed)``): oracle clouds are sampled from the scene's
+true geometry (every branch, trunk, pole and wire surface, leaves, apples; no occlusion), the apple list
+is the true apples with a horizontal approach axis from the base towards each apple. For every apple
+one harvest query (start pose -> pre-grasp, approach, retreat) and one box query (retreat end -> box,
+holding the apple) are planned, by the planner (RRT-Connect, direct edge first, shortcutting, optimal
+timing) and by the thesis-like baseline (RRT-Connect, no shortcutting, trapezoidal timing at 0.8).
+
+Every returned trajectory is judged against the twin's ground-truth geometry with exact coal
+primitives (the judge below; unpadded robot shapes from ``common/robot.py``), sampled so that no
+robot point moves more than 2 mm between samples. Hard: trunk, branch, pole, wire, ground, platform,
+box. Apples other than the target and leaves are soft (as in the twin).
+
+"Reachable" (ground truth): a pre-grasp and grasp IK solution exists whose poses and straight approach
+are free of hard ground-truth contact.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pomona.common import frames
+from pomona.common import robot as robot_lib
+from pomona.common.messages import AppleDetection, AppleList, LabeledPointCloud, PixelClass, PlanRequest
+
+START_KEY = "start"
+
+
+def parse_seeds(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part:
+            a, b = part.split("-")
+            out += list(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    if not out:
+        raise ValueError(f"no seeds in {text!r}; expected e.g. 1000-1029 or 4,8,15")
+    return out
+
+
+# ----------------------------------------------------------------------------- oracle perception
+
+def _capsule_surface(p0, p1, r, spacing=0.005) -> np.ndarray:
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    d = p1 - p0
+    L = float(np.linalg.norm(d))
+    z = d / L
+    x = np.cross(z, [1.0, 0, 0] if abs(z[0]) < 0.9 else [0, 1.0, 0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    n_ax = max(2, int(np.ceil(L / spacing)) + 1)
+    n_ang = max(4, int(np.ceil(2 * np.pi * r / spacing)))
+    t = np.linspace(0, 1, n_ax)[:, None, None]
+    a = np.linspace(0, 2 * np.pi, n_ang, endpoint=False)[None, :, None]
+    pts = p0 + t * d + r * (np.cos(a) * x + np.sin(a) * y)
+    return pts.reshape(-1, 3)
+
+
+def _sphere_surface(c, r, n=60, rng=None) -> np.ndarray:
+    v = (rng or np.random.default_rng(0)).normal(size=(n, 3))
+    return np.asarray(c) + r * v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def oracle_perception(scene, seq: int = 1) -> tuple[list[LabeledPointCloud], AppleList]:
+    """Labeled clouds (world frame) from the scene's true geometry, and the true apples."""
+    from pomona.sim.scene import pole_class
+
+    rng = np.random.default_rng(scene.seed)
+    parts: dict[int, list[np.ndarray]] = {int(c): [] for c in PixelClass}
+    for b in scene.branches:
+        parts[int(PixelClass.BRANCH)].append(_capsule_surface(b.p0_m, b.p1_m, b.radius_m))
+    for w in scene.wires:
+        parts[int(PixelClass.METAL_WIRE)].append(_capsule_surface(w.p0_m, w.p1_m, w.radius_m))
+    for p in scene.poles:
+        top = (p.base_m[0], p.base_m[1], p.base_m[2] + p.height_m)
+        parts[int(pole_class(p))].append(_capsule_surface(p.base_m, top, p.radius_m, 0.01))
+    for leaf in scene.leaves:
+        R = frames.quat_xyzw_to_matrix(leaf.quat_xyzw)
+        u = rng.uniform(-1, 1, (8, 2)) * np.array(leaf.size_m[:2])
+        parts[int(PixelClass.LEAVES)].append(np.asarray(leaf.centre_m) + u @ R[:, :2].T)
+    base = np.asarray(scene.station.base_m)
+    apples, inst = [], []
+    for a in scene.apples:
+        pts = _sphere_surface(a.centre_m, a.radius_m, 80, rng)
+        parts[int(PixelClass.APPLE)].append(pts)
+        inst.append(np.full(len(pts), a.apple_id, np.int32))
+        approach = np.asarray(a.centre_m) - base
+        approach[2] = 0.0
+        R = frames.frame_from_z_axis(approach / np.linalg.norm(approach), x_hint=(0.0, 0.0, 1.0))
+        apples.append(AppleDetection(a.apple_id, np.asarray(a.centre_m, float), frames.matrix_to_quat_xyzw(R),
+                                     float(a.radius_m), method="oracle"))
+    clouds = []
+    for cls, lst in parts.items():
+        if not lst:
+            continue
+        xyz = np.concatenate(lst).astype(np.float32)
+        ids = np.full(len(xyz), -1, np.int32)
+        if cls == int(PixelClass.APPLE):
+            ids = np.concatenate(inst)
+        clouds.append(LabeledPointCloud(0, seq, "world", xyz, np.full(len(xyz), cls, np.uint8), ids))
+    return clouds, AppleList(0, seq, apples)
+
+
+def scene_config_for(scene):
+    from pomona.services.planner.scene import SceneConfig, base_pose, cell_boxes
+
+    st = scene.station
+    return SceneConfig(base_pose_world=base_pose(st.base_m, st.base_yaw_rad),
+                       crop_below_base_m=st.base_m[2] - 0.02,
+                       static_boxes=cell_boxes(st.base_m[2], st.platform_centre_xy_m, st.platform_half_m,
+                                               st.box.centre_m, st.box.inner_half_m, st.box.wall_height_m,
+                                               st.box.wall_thickness_m),
+                       box_drop_world_m=(st.box.centre_m[0], st.box.centre_m[1],
+                                         st.box.centre_m[2] + st.box.wall_height_m + 0.13))
+
+
+# ----------------------------------------------------------------------------- ground-truth judge
+
+@dataclass
+class JudgeResult:
+    hard: list[str]
+    soft: list[str]
+
+
+class GroundTruthJudge:
+    """Exact coal primitives of the twin's scene (world frame) against unpadded robot shapes."""
+
+    def __init__(self, scene) -> None:
+        import coal
+
+        self.coal = coal
+        self.robot = robot_lib.Gen3Lite()
+        st = scene.station
+        self.T_world_base = frames.make_transform(frames.rot_z(st.base_yaw_rad), st.base_m)
+        objs: list[tuple[str, bool, object, np.ndarray, np.ndarray, np.ndarray]] = []  # name, hard, geom, T, lo, hi
+
+        def add(name, hard, geom, T, half_extent):
+            c = T[:3, 3]
+            objs.append((name, hard, geom, T, c - half_extent, c + half_extent))
+
+        def capsule(name, hard, p0, p1, r):
+            p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+            d = p1 - p0
+            T = frames.make_transform(frames.frame_from_z_axis(d / np.linalg.norm(d)), (p0 + p1) / 2)
+            add(name, hard, coal.Capsule(r, float(np.linalg.norm(d))), T, np.abs(d) / 2 + r)
+
+        for b in scene.branches:
+            capsule(b.name, True, b.p0_m, b.p1_m, b.radius_m)
+        for w in scene.wires:
+            capsule(w.name, True, w.p0_m, w.p1_m, w.radius_m)
+        for p in scene.poles:
+            capsule(p.name, True, p.base_m, (p.base_m[0], p.base_m[1], p.base_m[2] + p.height_m), p.radius_m)
+        for a in scene.apples:
+            add(a.name, False, coal.Sphere(a.radius_m), frames.make_transform(None, a.centre_m),
+                np.full(3, a.radius_m))
+        px, py = st.platform_centre_xy_m
+        hx, hy = st.platform_half_m
+        hz = st.base_m[2] / 2
+        add("platform", True, coal.Box(2 * hx, 2 * hy, 2 * hz), frames.make_transform(None, (px, py, hz)),
+            np.array([hx, hy, hz]))
+        add("ground", True, coal.Box(20, 20, 1.0), frames.make_transform(None, (0, 0, -0.5)), np.array([10, 10, 0.5]))
+        bx = st.box
+        t, h = bx.wall_thickness_m, bx.wall_height_m
+        ix, iy = bx.inner_half_m
+        cx, cy, cz = bx.centre_m
+        for name, c, he in (("box_floor", (cx, cy, cz - t / 2), (ix + t, iy + t, t / 2)),
+                            ("box_wall", (cx + ix + t / 2, cy, cz + h / 2), (t / 2, iy + t, h / 2)),
+                            ("box_wall", (cx - ix - t / 2, cy, cz + h / 2), (t / 2, iy + t, h / 2)),
+                            ("box_wall", (cx, cy + iy + t / 2, cz + h / 2), (ix + t, t / 2, h / 2)),
+                            ("box_wall", (cx, cy - iy - t / 2, cz + h / 2), (ix + t, t / 2, h / 2))):
+            add(name, True, coal.Box(*(2 * np.array(he))), frames.make_transform(None, c), np.array(he))
+        self.objs = objs
+        self.lo = np.array([o[4] for o in objs])
+        self.hi = np.array([o[5] for o in objs])
+        self.req = coal.CollisionRequest()
+
+    def _shape_geom(self, s):
+        c = self.coal
+        if s.kind == "capsule":
+            return c.Capsule(s.radius_m, 2 * s.half_length_m), np.full(3, s.half_length_m + s.radius_m)
+        he = np.asarray(s.half_extents_m)
+        return c.Box(*(2 * he)), np.full(3, float(np.linalg.norm(he)))
+
+    def contacts(self, q: np.ndarray, target_apple: str | None, fixed=("base_link", "shoulder_link")) -> JudgeResult:
+        c = self.coal
+        hard, soft = [], []
+        for s in self.robot.collision_shapes_world(q, T_world_base=self.T_world_base):
+            g, ext = self._shape_geom(s)
+            T = s.T_frame_shape
+            lo, hi = T[:3, 3] - ext, T[:3, 3] + ext
+            near = np.nonzero(np.all(self.lo <= hi, axis=1) & np.all(self.hi >= lo, axis=1))[0]
+            if not len(near):
+                continue
+            tf = c.Transform3s(T[:3, :3], T[:3, 3])
+            for k in near:
+                name, is_hard, geom, To = self.objs[k][:4]
+                if name == target_apple or (s.link in fixed and name == "platform"):
+                    continue
+                res = c.CollisionResult()
+                if c.collide(g, tf, geom, c.Transform3s(To[:3, :3], To[:3, 3]), self.req, res):
+                    (hard if is_hard else soft).append(f"{s.link}~{name}")
+        return JudgeResult(hard, soft)
+
+    def judge_trajectory(self, positions: np.ndarray, target_apple: str | None, step_m: float = 0.002) -> JudgeResult:
+        from pomona.services.planner.robot_model import displacement_bound_m
+
+        hard, soft = set(), set()
+        for i in range(len(positions) - 1):
+            n = max(1, int(np.ceil(float(displacement_bound_m(positions[i + 1] - positions[i])) / step_m)))
+            for t in np.arange(0 if i == 0 else 1, n + 1) / n:
+                r = self.contacts(positions[i] + t * (positions[i + 1] - positions[i]), target_apple)
+                hard.update(r.hard)
+                soft.update(r.soft)
+        return JudgeResult(sorted(hard), sorted(soft))
+
+
+def gt_reachable(judge: GroundTruthJudge, planner, apple_id: int, q_start: np.ndarray) -> bool:
+    """A pre-grasp + straight approach exists that the ground truth finds free of hard contact."""
+    from pomona.services.planner.cartesian import straight_line
+    from pomona.services.planner.goals import IkTarget, default_seeds, pregrasp_target, solve_many
+
+    a = planner.scene.apples[apple_id]
+    grasp = IkTarget(a.centre_base_m, a.approach_base)
+    pre = pregrasp_target(grasp, planner.config.backoff_m)
+    for q in solve_many(planner.ik, pre, default_seeds(q_start, np.random.default_rng(apple_id), 10)):
+        line = straight_line(planner.ik, q, pre, grasp)
+        if line is None:
+            continue
+        if not judge.judge_trajectory(line[::4] if len(line) > 8 else line, f"apple_{apple_id}", 0.004).hard:
+            return True
+    return False
+
+
+# ----------------------------------------------------------------------------- the run
+
+def _configs():
+    from pomona.services.planner.core import PlannerConfig
+
+    return {"planner": PlannerConfig(), "baseline": PlannerConfig(simplify=False, direct_first=False,
+                                                                   timing="trapezoid")}
+
+
+def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    from pomona.services.planner import timing
+    from pomona.services.planner.core import PlanFailure, Planner, build_problem
+    from pomona.services.planner.scene import build_scene
+    from pomona.sim.generate import START_JOINTS_RAD, generate_scene
+
+    q_start = np.array(START_JOINTS_RAD)
+    per: dict[str, list[dict]] = {k: [] for k in _configs()}
+    scene_ms = []
+    for seed in tqdm(seeds, desc="scenes", disable=not progress):
+        sc = generate_scene(seed)
+        clouds, apples = oracle_perception(sc)
+        t0 = time.perf_counter()
+        pscene = build_scene(scene_config_for(sc), clouds, apples)
+        scene_ms.append((time.perf_counter() - t0) * 1e3)
+        judge = GroundTruthJudge(sc) if judge_on else None
+        ids = [a.apple_id for a in sc.apples][: max_apples or None]
+        reach = {}
+        for name, cfg in _configs().items():
+            planner = Planner(pscene, cfg)
+            for aid in ids:
+                if aid not in reach and judge is not None:
+                    reach[aid] = gt_reachable(judge, planner, aid, q_start)
+                rec = {"seed": seed, "apple_id": aid, "reachable": bool(reach.get(aid, True))}
+                req = PlanRequest(f"{seed}-{aid}", q_start, "apple", apple_id=aid, timeout_s=1.0)
+                n0 = planner.n_checks
+                t1 = time.perf_counter()
+                try:
+                    res = planner.solve(build_problem(req, pscene, cfg))
+                    segs = list(res.segments)
+                    breq = PlanRequest(f"{seed}-{aid}-box", segs[-1].positions_rad[-1], "box", timeout_s=1.0,
+                                       options={"held_apple_radius_m": pscene.apples[aid].radius_m})
+                    t_apple = (time.perf_counter() - t1) * 1e3
+                    bres = planner.solve(build_problem(breq, pscene, cfg))
+                    segs += bres.segments
+                    rec["ok"] = True
+                    rec["info"] = {**res.info, **{f"box_{k}": v for k, v in bres.info.items()}}
+                    rec["timings_ms"] = res.timings_ms
+                except PlanFailure as exc:
+                    rec["ok"] = False
+                    rec["error"] = exc.error.value
+                    rec["message"] = exc.message
+                    segs = []
+                    t_apple = (time.perf_counter() - t1) * 1e3
+                dt = time.perf_counter() - t1
+                rec["plan_ms"] = dt * 1e3
+                rec["apple_plan_ms"] = t_apple
+                rec["checks"] = planner.n_checks - n0
+                if segs:
+                    rec["trajectory_s"] = float(sum(s.duration_s for s in segs))
+                    lb = sum(timing.lower_bound_s(s.positions_rad[0], s.positions_rad[-1], req.speed_scale)
+                             for s in segs)
+                    rec["lower_bound_s"] = float(lb)
+                    rec["path_length_rad"] = float(sum(np.abs(np.diff(s.positions_rad, axis=0)).sum() for s in segs))
+                    rec["limit_violations"] = sum(len(timing.check_limits(s, req.speed_scale)) for s in segs)
+                    if judge is not None:
+                        hard, soft = set(), set()
+                        for s in segs:
+                            r = judge.judge_trajectory(s.positions_rad, f"apple_{aid}")
+                            hard.update(r.hard)
+                            soft.update(r.soft)
+                        rec["gt_hard"] = sorted(hard)
+                        rec["gt_soft"] = sorted(soft)
+                per[name].append(rec)
+    return {"per_query": per, "scene_build_ms": scene_ms}
+
+
+def summarise(recs: list[dict]) -> dict:
+    ok = [r for r in recs if r["ok"]]
+    reach = [r for r in recs if r["reachable"]]
+    t = np.array([r["plan_ms"] for r in recs]) if recs else np.zeros(1)
+    checks = sum(r["checks"] for r in recs)
+    return {
+        "queries": len(recs),
+        "plan_ms": {"median": float(np.median(t)), "p95": float(np.percentile(t, 95)), "mean": float(np.mean(t))},
+        "apple_plan_ms": {"median": float(np.median([r["apple_plan_ms"] for r in recs]))},
+        "success_rate_reachable": (sum(r["ok"] for r in reach) / len(reach)) if reach else None,
+        "success_rate_all": len(ok) / len(recs) if recs else None,
+        "reachable": len(reach),
+        "checks_per_s": checks / (t.sum() / 1e3) if t.sum() > 0 else None,
+        "trajectory_s": {"mean": float(np.mean([r["trajectory_s"] for r in ok])) if ok else None},
+        "lower_bound_ratio": {"mean": float(np.mean([r["trajectory_s"] / r["lower_bound_s"] for r in ok]))
+                              if ok else None},
+        "path_length_rad": {"mean": float(np.mean([r["path_length_rad"] for r in ok])) if ok else None},
+        "ground_truth_collisions": sum(1 for r in ok if r.get("gt_hard")),
+        "soft_contacts": sum(1 for r in ok if r.get("gt_soft")),
+        "limit_violations": sum(r.get("limit_violations", 0) for r in ok),
+        "errors": {e: sum(1 for r in recs if r.get("error") == e) for e in {r.get("error") for r in recs} if e},
+        "direct_fraction": (sum(1 for r in ok if r.get("info", {}).get("direct")) / len(ok)) if ok else None,
+    }
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="pomona bench planner", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", default="1000-1009", help="held-out scene seeds: 1000-1029 or 4,8,15")
+    ap.add_argument("--out", default="bench_out/planner", help="output folder (planner.json)")
+    ap.add_argument("--max-apples", type=int, default=None, help="apples per scene (default all)")
+    ap.add_argument("--no-judge", action="store_true", help="skip the ground-truth judge")
+    args = ap.parse_args(argv)
+    seeds = parse_seeds(args.seeds)
+    raw = run(seeds, args.max_apples, not args.no_judge)
+    out = {"planner": summarise(raw["per_query"]["planner"]),
+           "baseline": summarise(raw["per_query"]["baseline"]),
+           "scene_build_ms": {"median": float(np.median(raw["scene_build_ms"]))},
+           "seeds": seeds, "machine": f"{platform.node()} {platform.processor() or platform.machine()} "
+                                      f"{os.cpu_count()} cpus", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+    out.update({k: out["planner"][k] for k in ("plan_ms", "success_rate_reachable", "checks_per_s", "trajectory_s",
+                                               "lower_bound_ratio", "ground_truth_collisions")})
+    d = Path(args.out)
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "planner.json").write_text(json.dumps(out, indent=2))
+    (d / "planner_queries.json").write_text(json.dumps(raw, indent=1, default=str))
+    print(json.dumps({k: out[k] for k in ("planner", "baseline")}, indent=2))
+    return 0

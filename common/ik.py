@@ -1,0 +1,280 @@
+"""Inverse kinematics for the Gen3 Lite: damped least squares with Levenberg-Marquardt damping,
+joint limits enforced by projection (joints pinned at a limit drop out of the step), several
+seeds (the caller's first, then seeded random ones).
+
+Two modes, chosen in the :class:`IkProblem`:
+
+* ``"pose"``: position and full orientation of ``frame``;
+* ``"approach"``: position and the frame's z axis only (the approach axis); the rotation about
+  z is free, which suits apples (any roll about the approach axis grasps a sphere).
+
+Errors, in ``base_link`` axes: position ``p_target - p`` (m) and the rotation vector taking the
+current orientation to the target (``log3(R_target R^T)``, rad) in ``"pose"`` mode, or the
+rotation vector of the smallest rotation taking the current z axis onto the target's in
+``"approach"`` mode (its two components normal to z). The Jacobian is :meth:`Gen3Lite.jacobian`'s
+(LOCAL_WORLD_ALIGNED), so each iteration is one pinocchio call plus a 6x6 solve.
+
+Build the problem (:class:`IkProblem`), then solve it (:class:`IkSolver.solve` or
+:func:`solve_ik`); a failed :class:`IkResult` carries the problem, the best q found and the reason.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import pinocchio as pin
+
+from . import frames
+from . import robot_description as rd
+from .robot import TOOL_FRAME, Gen3Lite, RobotError
+
+__all__ = ["IkError", "IkFailedError", "IkProblem", "IkResult", "IkSolver", "solve_ik"]
+
+IkMode = Literal["pose", "approach"]
+
+# A quick out-of-reach verdict for tool_frame targets: joint_2's origin lies on a 0.03 m circle about
+# the base z axis at the shoulder height, and tool_frame is never further from it than the sum of the
+# link offsets after it (triangle inequality; 0.769 m, vs 0.7624 m stretched).
+_SHOULDER_CENTRE_M = np.array([0.0, 0.0, rd.ARM_JOINTS[0].xyz[2] + rd.ARM_JOINTS[1].xyz[2]])
+_TOOL_REACH_BOUND_M = (float(np.hypot(*rd.ARM_JOINTS[1].xyz[:2]))
+                       + sum(float(np.linalg.norm(j.xyz)) for j in rd.ARM_JOINTS[2:])
+                       + sum(float(np.linalg.norm(f.xyz)) for f in rd.FIXED_FRAMES if f.name in ("dummy_link", TOOL_FRAME)))
+
+
+class IkError(ValueError):
+    """A malformed IK problem or seed."""
+
+
+@dataclass(frozen=True)
+class IkProblem:
+    """What to solve: ``frame`` (default tool_frame) at ``T_base_target`` (4x4, in base_link).
+
+    Tolerances: a solution has position error <= ``position_tol_m`` and rotation error (full
+    rotation, or the z axis's angle in ``"approach"`` mode) <= ``rotation_tol_rad``. Joints stay
+    within the limits shrunk by ``limit_margin_rad``. Each seed gets at most ``max_iterations``
+    iterations and at most ``max_seeds`` seeds are tried (given seeds first, then random ones).
+    """
+
+    T_base_target: np.ndarray
+    mode: IkMode = "pose"
+    frame: str = TOOL_FRAME
+    position_tol_m: float = 1e-5
+    rotation_tol_rad: float = 1e-4
+    limit_margin_rad: float = 0.0
+    max_iterations: int = 60
+    max_seeds: int = 40
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "T_base_target", frames.as_transform(self.T_base_target, "T_base_target"))
+        if self.mode not in ("pose", "approach"):
+            raise IkError(f"mode: expected 'pose' or 'approach', got {self.mode!r}")
+        for name in ("position_tol_m", "rotation_tol_rad"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise IkError(f"{name}: expected a positive finite number, got {v!r}")
+        if not (math.isfinite(self.limit_margin_rad) and 0.0 <= self.limit_margin_rad < 1.0):
+            raise IkError(f"limit_margin_rad: expected 0 <= margin < 1 rad, got {self.limit_margin_rad!r}")
+        for name in ("max_iterations", "max_seeds"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise IkError(f"{name}: expected an int >= 1, got {v!r}")
+
+    @classmethod
+    def from_world(cls, T_world_target: object, T_world_base: object, **kwargs: object) -> IkProblem:
+        """The same problem for a target given in world: T_base_target = inv(T_world_base) @ T_world_target."""
+        T = frames.invert(frames.as_transform(T_world_base, "T_world_base")) @ frames.as_transform(
+            T_world_target, "T_world_target")
+        return cls(T_base_target=T, **kwargs)  # type: ignore[arg-type]
+
+    @classmethod
+    def from_position_and_axis(cls, position_m: object, approach_axis: object, **kwargs: object) -> IkProblem:
+        """An ``"approach"`` problem: ``frame`` at ``position_m`` with its z along ``approach_axis`` (base_link)."""
+        T = frames.make_transform(frames.frame_from_z_axis(approach_axis), frames.as_vector3(position_m, "position_m"))
+        return cls(T_base_target=T, mode="approach", **kwargs)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class IkResult:
+    """The outcome. ``q`` is the solution, or on failure the best configuration found.
+    ``reason``: ``""`` on success, ``"out_of_reach"`` (the target lies beyond the arm's reach,
+    no iteration run) or ``"not_converged"`` (no seed met the tolerances)."""
+
+    success: bool
+    q: np.ndarray
+    position_error_m: float
+    rotation_error_rad: float
+    iterations: int
+    seeds_tried: int
+    problem: IkProblem
+    reason: str = ""
+    seed_index: int = -1
+    """Which seed converged (index into the given seeds, then the random ones); -1 on failure."""
+
+    def raise_if_failed(self) -> IkResult:
+        if not self.success:
+            raise IkFailedError(self)
+        return self
+
+
+class IkFailedError(RuntimeError):
+    """Raised by :meth:`IkResult.raise_if_failed`; carries ``result`` and ``problem``."""
+
+    def __init__(self, result: IkResult) -> None:
+        self.result = result
+        self.problem = result.problem
+        p = result.problem
+        super().__init__(
+            f"IK failed ({result.reason}) for {p.frame} at {np.round(p.T_base_target[:3, 3], 4).tolist()} "
+            f"(mode {p.mode}): best error {result.position_error_m:.3g} m / {result.rotation_error_rad:.3g} rad "
+            f"after {result.seeds_tried} seeds, {result.iterations} iterations")
+
+
+@dataclass
+class _Eval:
+    q: np.ndarray
+    err: np.ndarray
+    J: np.ndarray
+    pos_err: float
+    rot_err: float
+    cost: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.cost = float(self.err @ self.err)
+
+
+class IkSolver:
+    """Reusable solver bound to one :class:`Gen3Lite` (not thread-safe: one per thread).
+
+    ``initial_damping``: the LM damping to start each seed with (adapted: x0.3 on an accepted
+    step, x10 on a rejected one; a seed ends when it exceeds 1e4). ``max_step_rad``: the largest
+    joint change per iteration. A seed is abandoned early when a joint sits at a limit and the
+    squared error has not dropped below ``stall_ratio`` times its value ``stall_window``
+    iterations ago (0 disables): most failing seeds end that way.
+    """
+
+    def __init__(self, robot: Gen3Lite | None = None, *, initial_damping: float = 1e-3,
+                 max_step_rad: float = 0.6, stall_window: int = 6, stall_ratio: float = 0.8) -> None:
+        self.robot = robot if robot is not None else Gen3Lite()
+        self.initial_damping = initial_damping
+        self.max_step_rad = max_step_rad
+        self.stall_window = stall_window
+        self.stall_ratio = stall_ratio
+
+    # ---------------------------------------------------------------- error and Jacobian
+    def _evaluate(self, q: np.ndarray, problem: IkProblem, fid: int) -> _Eval:
+        model, data = self.robot.model, self.robot.data
+        pin.computeJointJacobians(model, data, q)  # forward kinematics + joint Jacobians
+        M = pin.updateFramePlacement(model, data, fid)
+        J6 = pin.getFrameJacobian(model, data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        R, p = M.rotation, M.translation
+        Tt = problem.T_base_target
+        e_p = Tt[:3, 3] - p
+        if problem.mode == "pose":
+            e_r = pin.log3(Tt[:3, :3] @ R.T)
+            err = np.concatenate([e_p, e_r])
+            J = J6
+            rot_err = float(np.linalg.norm(e_r))
+        else:
+            z, zt = R[:, 2], Tt[:3, 2]
+            c = np.cross(z, zt)
+            s = float(np.linalg.norm(c))
+            angle = math.atan2(s, float(z @ zt))
+            if s > 1e-12:
+                r = c / s * angle
+            elif angle > 1.0:  # anti-parallel: turn about the current x axis
+                r = R[:, 0] * angle
+            else:
+                r = np.zeros(3)
+            P = R[:, :2].T  # omega components normal to the current z axis
+            err = np.concatenate([e_p, P @ r])
+            J = np.vstack([J6[:3], P @ J6[3:]])
+            rot_err = angle
+        return _Eval(q, err, J, float(np.linalg.norm(e_p)), rot_err)
+
+    def _converged(self, ev: _Eval, problem: IkProblem) -> bool:
+        return ev.pos_err <= problem.position_tol_m and ev.rot_err <= problem.rotation_tol_rad
+
+    def _solve_from(self, q0: np.ndarray, problem: IkProblem, fid: int, lo: np.ndarray, hi: np.ndarray
+                    ) -> tuple[_Eval, int]:
+        ev = self._evaluate(np.clip(q0, lo, hi), problem, fid)
+        lam = self.initial_damping
+        it = 0
+        history = [ev.cost]
+        while it < problem.max_iterations and not self._converged(ev, problem):
+            it += 1
+            # stalled against a joint limit (how most failing seeds end): give up this seed early
+            if (self.stall_window and it > self.stall_window
+                    and ev.cost > self.stall_ratio * history[-self.stall_window]
+                    and np.any((ev.q <= lo + 1e-12) | (ev.q >= hi - 1e-12))):
+                break
+            J = ev.J
+            free = np.ones(6, dtype=bool)
+            for _ in range(2):  # joints at a limit that the step pushes further out are pinned
+                Jf = J * free
+                dq = Jf.T @ np.linalg.solve(Jf @ Jf.T + lam * np.eye(J.shape[0]), ev.err)
+                pinned = ((ev.q <= lo + 1e-12) & (dq < 0)) | ((ev.q >= hi - 1e-12) & (dq > 0))
+                if not np.any(pinned & free):
+                    break
+                free &= ~pinned
+            n = float(np.max(np.abs(dq)))
+            if n > self.max_step_rad:
+                dq *= self.max_step_rad / n
+            trial = self._evaluate(np.clip(ev.q + dq, lo, hi), problem, fid)
+            if trial.cost < ev.cost:
+                ev = trial
+                lam = max(lam * 0.3, 1e-9)
+            else:
+                lam *= 10.0
+                if lam > 1e4:  # stuck at a local minimum (or a limit): give up this seed
+                    break
+            history.append(ev.cost)
+        return ev, it
+
+    # ---------------------------------------------------------------- public
+    def solve(self, problem: IkProblem, seeds: Iterable[object] = (),
+              rng: np.random.Generator | int | None = 0) -> IkResult:
+        """Solve ``problem`` from ``seeds`` (tried first, in order), then from random configurations
+        drawn from ``rng`` (a Generator or a seed; default seed 0, so results are reproducible)."""
+        if not isinstance(problem, IkProblem):
+            raise IkError(f"problem: expected an IkProblem, got {type(problem).__name__}")
+        try:
+            fid = self.robot.frame_id(problem.frame)
+            given = [self.robot.check_q(s, f"seeds[{i}]") for i, s in enumerate(seeds)]
+        except RobotError as e:
+            raise IkError(str(e)) from None
+        lo = self.robot.lower_limits_rad + problem.limit_margin_rad
+        hi = self.robot.upper_limits_rad - problem.limit_margin_rad
+        if problem.frame == TOOL_FRAME:
+            d = float(np.linalg.norm(problem.T_base_target[:3, 3] - _SHOULDER_CENTRE_M))
+            if d > _TOOL_REACH_BOUND_M:
+                q = np.clip(given[0] if given else np.zeros(6), lo, hi)
+                ev = self._evaluate(q, problem, fid)
+                return IkResult(False, q, ev.pos_err, ev.rot_err, 0, 0, problem, "out_of_reach")
+        gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        best: _Eval | None = None
+        total_it = 0
+        n_seeds = max(problem.max_seeds, len(given))
+        tried = 0
+        while tried < n_seeds:
+            q0 = given[tried] if tried < len(given) else gen.uniform(lo, hi)
+            ev, it = self._solve_from(q0, problem, fid, lo, hi)
+            total_it += it
+            tried += 1
+            if self._converged(ev, problem):
+                return IkResult(True, ev.q.copy(), ev.pos_err, ev.rot_err, total_it, tried, problem, "",
+                                tried - 1)
+            if best is None or ev.cost < best.cost:
+                best = ev
+        assert best is not None  # n_seeds >= 1
+        return IkResult(False, best.q.copy(), best.pos_err, best.rot_err, total_it, tried, problem,
+                        "not_converged")
+
+
+def solve_ik(problem: IkProblem, robot: Gen3Lite | None = None, seeds: Iterable[object] = (),
+             rng: np.random.Generator | int | None = 0) -> IkResult:
+    """One-shot :meth:`IkSolver.solve` (builds a solver; keep an :class:`IkSolver` for repeated calls)."""
+    return IkSolver(robot).solve(problem, seeds, rng)

@@ -1,0 +1,257 @@
+"""The lifecycle of a service process, and nothing else.
+
+Every service's ``main(argv)`` is a few lines::
+
+    def build(session, ks, args):
+        core = Planner(...)                      # pure logic, no zenoh
+        return [serve(session, ks.planner_plan, PlanRequest, core.plan, threaded=True),
+                TypedPublisher(session, ks.planner_scene, PlanningSceneSummary)]
+
+    def main(argv):
+        return run_service("planner", build, argv)
+
+:func:`run_service` parses the common options (``--robot-id``, ``--zenoh-mode``,
+``--connect``, ``--listen``, ``--config``, plus whatever a service adds to
+:func:`service_parser`), opens the session with :func:`transport.open_session`, calls
+``build``, then declares the liveliness token ``ks.health(name)`` (so "up" means "ready
+to serve"), and waits. On SIGTERM or SIGINT (or :meth:`ServiceContext.stop`) it
+undeclares the token first (others see the service go at once), then everything ``build``
+returned, in reverse order, and closes the session, so the process exits promptly. A
+second signal, or a shutdown that takes longer than ``exit_timeout_s``, ends the process
+at once with status 130 or 70.
+
+``build`` may return anything with ``undeclare()`` or ``close()``, or a plain callable
+(called at shutdown). :class:`Periodic` runs a function at a fixed rate on its own thread
+(state publishers at 50-100 Hz) and stops when the service does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, replace
+from types import FrameType
+from typing import Any, Protocol, runtime_checkable
+
+import zenoh
+
+from .keys import KeySpace
+from .transport import TransportConfig, declare_token, open_session
+
+log = logging.getLogger(__name__)
+
+ENV_ROBOT_ID = "POMONA_ROBOT_ID"
+
+
+@runtime_checkable
+class Undeclarable(Protocol):
+    def undeclare(self) -> Any: ...
+
+
+@runtime_checkable
+class Closable(Protocol):
+    def close(self) -> Any: ...
+
+
+Resource = Undeclarable | Closable | Callable[[], Any]
+Build = Callable[..., Iterable[Resource] | None]
+
+
+def add_common_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the options every service shares. Their defaults come from the environment."""
+    g = parser.add_argument_group("robot and zenoh")
+    g.add_argument("--robot-id", default=os.environ.get(ENV_ROBOT_ID, "default"),
+                   help=f"robot namespace of every key (env {ENV_ROBOT_ID}; default %(default)s)")
+    g.add_argument("--zenoh-mode", choices=("peer", "client", "router"), default=None,
+                   help="zenoh mode (env POMONA_ZENOH_MODE; default peer)")
+    g.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; env POMONA_ZENOH_CONNECT)")
+    g.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable; env POMONA_ZENOH_LISTEN)")
+    g.add_argument("--config", default=None, metavar="FILE",
+                   help="zenoh JSON5 config file: TLS, users, access control (env POMONA_ZENOH_CONFIG)")
+    return parser
+
+
+def service_parser(name: str, description: str | None = None) -> argparse.ArgumentParser:
+    """An ``ArgumentParser`` for ``pomona <name>`` with the common options already added."""
+    return add_common_args(argparse.ArgumentParser(prog=f"pomona {name}", description=description))
+
+
+def transport_config_from_args(args: argparse.Namespace, env: dict[str, str] | None = None) -> TransportConfig:
+    """Environment first (``TransportConfig.from_env``), then the command line overrides it."""
+    cfg = TransportConfig.from_env(env)
+    updates: dict[str, Any] = {}
+    if getattr(args, "zenoh_mode", None):
+        updates["mode"] = args.zenoh_mode
+    if getattr(args, "connect", None):
+        updates["connect"] = tuple(args.connect)
+    if getattr(args, "listen", None):
+        updates["listen"] = tuple(args.listen)
+    if getattr(args, "config", None):
+        updates["config_file"] = args.config
+    return replace(cfg, **updates)
+
+
+class Periodic:
+    """Call ``fn()`` every ``period_s`` on a daemon thread until :meth:`close`.
+
+    Ticks are scheduled on a fixed grid (no drift); when ``fn`` overruns, missed ticks are
+    skipped, not queued (``overruns`` counts them). An exception from ``fn`` stops the loop
+    and is re-raised by :meth:`close`.
+    """
+
+    def __init__(self, period_s: float, fn: Callable[[], Any], name: str = "periodic") -> None:
+        if not period_s > 0:
+            raise ValueError(f"period_s must be positive, got {period_s}")
+        self.period_s = period_s
+        self._fn = fn
+        self._stop = threading.Event()
+        self.ticks = 0
+        self.overruns = 0
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self._fn()
+            except BaseException as exc:  # handed to close(), which re-raises it
+                self.error = exc
+                return
+            self.ticks += 1
+            next_t += self.period_s
+            now = time.monotonic()
+            if now > next_t:
+                missed = int((now - next_t) / self.period_s) + 1
+                self.overruns += missed
+                next_t += missed * self.period_s
+            self._stop.wait(next_t - now)
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        self._stop.set()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout_s)
+        if self.error is not None:
+            raise RuntimeError(f"periodic task {self._thread.name!r} failed") from self.error
+
+
+@dataclass
+class ServiceContext:
+    """What a running service holds: its name, keys, session and parsed arguments."""
+
+    name: str
+    ks: KeySpace
+    session: zenoh.Session
+    args: argparse.Namespace
+    stop_event: threading.Event = field(default_factory=threading.Event)
+
+    def stop(self) -> None:
+        """Ask the service to shut down (as SIGTERM does)."""
+        self.stop_event.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self.stop_event.is_set()
+
+
+def _call_build(build: Build, ctx: ServiceContext) -> list[Resource]:
+    n_params = len(inspect.signature(build).parameters)
+    if n_params == 2:
+        out = build(ctx.session, ctx.ks)
+    elif n_params == 3:
+        out = build(ctx.session, ctx.ks, ctx.args)
+    elif n_params == 1:
+        out = build(ctx)
+    else:
+        raise TypeError("build must take (session, ks), (session, ks, args) or (ctx)")
+    resources = list(out or [])
+    for r in resources:
+        if not (isinstance(r, (Undeclarable, Closable)) or callable(r)):
+            raise TypeError(f"build returned {type(r).__name__}, which has neither undeclare() nor close()")
+    return resources
+
+
+def release(resources: Iterable[Resource]) -> list[BaseException]:
+    """Undeclare / close / call each resource in reverse order; returns the errors raised."""
+    errors: list[BaseException] = []
+    for r in reversed(list(resources)):
+        try:
+            if isinstance(r, Undeclarable):
+                r.undeclare()
+            elif isinstance(r, Closable):
+                r.close()
+            else:
+                r()
+        except Exception as exc:  # keep releasing the rest; every error is reported by the caller
+            errors.append(exc)
+    return errors
+
+
+def run_service(name: str, build: Build, argv: list[str] | None = None, *,
+                parser: argparse.ArgumentParser | None = None, description: str | None = None,
+                exit_timeout_s: float = 5.0, ready: Callable[[ServiceContext], None] | None = None,
+                ) -> int:
+    """Run service ``name`` until SIGTERM/SIGINT; returns the process exit status.
+
+    ``build`` is called as ``build(session, ks)``, ``build(session, ks, args)`` or
+    ``build(ctx)`` (by its number of parameters) and returns what to release at the end.
+    ``parser`` (from :func:`service_parser`) adds service-specific options. ``ready`` is
+    called once the token is declared (tests, launchers). Signals are only installed when
+    called from the main thread; elsewhere stop it with ``ctx.stop()`` from ``ready``.
+    """
+    parser = parser or service_parser(name, description)
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    ks = KeySpace(args.robot_id)
+    health_key = ks.health(name)
+    session = open_session(transport_config_from_args(args))
+    ctx = ServiceContext(name, ks, session, args)
+
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        def _on_signal(signum: int, _frame: FrameType | None) -> None:
+            if ctx.stop_event.is_set():  # second signal: do not wait any longer
+                os._exit(130)
+            log.info("%s: signal %d, stopping", name, signum)
+            ctx.stop_event.set()
+
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            previous[sig] = signal.signal(sig, _on_signal)
+
+    resources: list[Resource] = []
+    token = None
+    try:
+        resources = _call_build(build, ctx)
+        token = declare_token(session, health_key)
+        log.info("%s up on %s", name, health_key)
+        if ready is not None:
+            ready(ctx)
+        while not ctx.stop_event.wait(0.5):
+            pass
+    finally:
+        watchdog = threading.Timer(exit_timeout_s, _force_exit, args=(name, exit_timeout_s))
+        watchdog.daemon = True
+        watchdog.start()
+        errors = release(list(resources) + ([token] if token is not None else []))  # token goes first
+        session.close()
+        watchdog.cancel()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    for exc in errors:
+        log.error("%s: releasing a resource failed: %r", name, exc)
+    return 1 if errors else 0
+
+
+def _force_exit(name: str, timeout_s: float) -> None:
+    sys.stderr.write(f"pomona {name}: shutdown took more than {timeout_s:.3g} s, exiting now\n")
+    sys.stderr.flush()
+    os._exit(70)

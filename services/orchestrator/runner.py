@@ -1,0 +1,439 @@
+"""The orchestrator's zenoh shell: runs the pure state machine's commands as queries.
+
+One loop owns the :class:`~.fsm.Machine`. Events come from a queue: results of commands (run
+one at a time on a worker thread, each query with a timeout), liveliness changes of the
+required services, and orchestrator commands (start, pause, resume, stop). After every step the
+runner publishes the FSM state (latched, so late joiners get it), and executes the new commands.
+
+While a trajectory executes the runner publishes heartbeats for it, so the arm stops by itself
+if the orchestrator dies. A timed-out or failed query becomes a failed result event; the
+machine decides whether to retry.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import zenoh
+from pomona.common.codec import MessageError
+from pomona.common.keys import KeySpace
+from pomona.common.messages import (
+    ApplePoseReply,
+    ApplePoseRequest,
+    Contact,
+    ExecuteReply,
+    ExecuteRequest,
+    ExecuteStatus,
+    FsmEvent,
+    FsmState,
+    GripperCommand,
+    GripperReply,
+    HarvestAttempt,
+    Heartbeat,
+    JointState,
+    JointTrajectory,
+    OrchestratorCommand,
+    OrchestratorReply,
+    PlanReply,
+    PlanRequest,
+    SceneUpdateRequest,
+    SceneUpdateSummary,
+    SimGroundTruth,
+    SimRequest,
+    StopReply,
+    StopRequest,
+)
+from pomona.common.transport import (
+    LatchedPublisher,
+    Latest,
+    LivenessWatcher,
+    ServicesMissing,
+    TransportError,
+    TypedPublisher,
+    declare_token,
+    query,
+    serve,
+)
+
+from . import fsm
+from .records import AttemptLog, build_attempt, judge
+
+log = logging.getLogger("pomona.orchestrator")
+
+REQUIRED_SERVICES: tuple[str, ...] = ("camera", "perception", "planner", "arm")
+
+
+@dataclass(frozen=True)
+class Timeouts:
+    gripper_s: float = 10.0
+    plan_s: float = 15.0
+    scene_s: float = 60.0
+    apple_pose_s: float = 5.0
+    stop_s: float = 2.0
+    truth_s: float = 5.0
+    execute_factor: float = 1.5  # x trajectory duration (an arm in real time) ...
+    execute_margin_s: float = 15.0  # ... plus this
+
+
+@dataclass(frozen=True)
+class RunnerConfig:
+    fsm: fsm.FsmConfig = field(default_factory=fsm.FsmConfig)
+    timeouts: Timeouts = field(default_factory=Timeouts)
+    required: tuple[str, ...] = REQUIRED_SERVICES
+    wait_services_s: float = 120.0
+    records_path: str | None = None
+    scene_id: str = ""
+    judge: bool = False  # sim only: ask the twin's ground truth (judge data, never used to decide)
+    home_rad: tuple[float, ...] | None = None  # None: the joints the arm is at when the run starts
+    speed_scale: float = 0.8
+    planner: str = "RRTConnect"
+    plan_timeout_s: float = 2.0  # the planner's own budget per request
+    heartbeat_period_s: float = 0.1
+    heartbeat_timeout_s: float = 2.0
+    autostart: bool = True
+
+
+@dataclass
+class RunStats:
+    """Totals of a whole run, tries or not (home moves and recoveries included)."""
+
+    robot_s: float = 0.0  # executions and gripper motions (simulated robot time in sim)
+    planning_s: float = 0.0  # wall time of plan queries
+    scene_updates: list[tuple[float, int]] = field(default_factory=list)  # (update_ms, n_apples)
+    wall_s: float = 0.0  # from start to the terminal state
+
+    def as_dict(self) -> dict:
+        return {"robot_s": self.robot_s, "planning_s": self.planning_s, "wall_s": self.wall_s,
+                "scene_updates": [{"update_ms": u, "n_apples": n} for u, n in self.scene_updates]}
+
+
+def _now_ns() -> int:
+    return time.time_ns()
+
+
+class Runner:
+    """Executes the state machine's commands against the services of one robot."""
+
+    def __init__(self, session: zenoh.Session, ks: KeySpace, cfg: RunnerConfig | None = None, *,
+                 on_transition: Callable[[FsmState], None] | None = None,
+                 on_attempt: Callable[[HarvestAttempt], None] | None = None) -> None:
+        self.session, self.ks = session, ks
+        self.cfg = cfg or RunnerConfig()
+        self.machine = fsm.Machine(config=self.cfg.fsm)
+        self.on_transition = on_transition
+        self.on_attempt = on_attempt
+        self.attempts: list[HarvestAttempt] = []
+        self.events: queue.Queue[fsm.Event] = queue.Queue()
+        self._work: queue.Queue[fsm.Command | None] = queue.Queue()
+        self._plans: dict[str, list[JointTrajectory]] = {}
+        self._joints: np.ndarray | None = None
+        self._home: np.ndarray | None = None if self.cfg.home_rad is None else np.asarray(self.cfg.home_rad, float)
+        self._contacts: list[Contact] = []
+        self._truth_at_scene: SimGroundTruth | None = None
+        self._held_radius_m = 0.0
+        self._hb_rid: str | None = None
+        self._hb_lock = threading.Lock()
+        self._closing = threading.Event()
+        self._entities: list = []
+        self._threads: list[threading.Thread] = []
+        self._log: AttemptLog | None = None
+        self._last_key: tuple[str, str] = ("", "")
+        self._t0 = time.monotonic()
+        self.stats = RunStats()
+
+    # ---------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        s, ks = self.session, self.ks
+        self._state_pub = LatchedPublisher(s, ks.orchestrator_state, FsmState)
+        self._event_pub = TypedPublisher(s, ks.orchestrator_event, FsmEvent)
+        self._attempt_pub = TypedPublisher(s, ks.orchestrator_attempt, HarvestAttempt)
+        self._hb_pub = TypedPublisher(s, ks.arm_heartbeat, Heartbeat)
+        self._joint_sub = Latest(s, ks.arm_joint_state, JointState)
+        self._watcher = LivenessWatcher(s, ks, self._on_liveliness)
+        self._entities = [self._state_pub, self._event_pub, self._attempt_pub, self._hb_pub, self._joint_sub,
+                          self._watcher,
+                          serve(s, ks.orchestrator_command, OrchestratorCommand, self._on_command)]
+        if self.cfg.records_path:
+            self._log = AttemptLog(self.cfg.records_path)
+        for target, name in ((self._worker, "fsm-worker"), (self._heartbeats, "fsm-heartbeat")):
+            th = threading.Thread(target=target, name=name, daemon=True)
+            th.start()
+            self._threads.append(th)
+        self._entities.append(declare_token(s, ks.health("orchestrator")))
+        self._publish_state(force=True)
+
+    def close(self) -> None:
+        self._closing.set()
+        self._work.put(None)
+        for th in self._threads:
+            th.join(2.0)
+        for ent in reversed(self._entities):
+            ent.undeclare()
+        self._entities = []
+        if self._log is not None:
+            self._log.close()
+
+    # ---------------------------------------------------------------- event sources
+    def _on_liveliness(self, service: str, up: bool) -> None:
+        if service not in self.cfg.required:
+            return
+        t = time.monotonic()
+        if not up:
+            log.warning("service %s is gone", service)
+            self.events.put(fsm.ServiceLost(service=service, t_s=t))
+        elif all(self._watcher.is_alive(r) for r in self.cfg.required):
+            self.events.put(fsm.ServicesReady(t_s=t))
+
+    def _on_command(self, cmd: OrchestratorCommand) -> OrchestratorReply:
+        t = time.monotonic()
+        ev = {"start": fsm.Start, "pause": fsm.Pause, "resume": fsm.Resume}.get(cmd.command)
+        self.events.put(ev(t_s=t) if ev is not None else fsm.Stop(reason="stop command", t_s=t))
+        return OrchestratorReply(True, f"{cmd.command} queued", self.machine.phase.value)
+
+    def missing_services(self) -> list[str]:
+        return sorted(set(self.cfg.required) - set(self._watcher.alive()))
+
+    # ---------------------------------------------------------------- the loop
+    def run(self, stop: threading.Event | None = None) -> fsm.Machine:
+        """Wait for the services, start (if ``autostart``) and run until a terminal state."""
+        stop = stop or threading.Event()
+        deadline = time.monotonic() + self.cfg.wait_services_s
+        while True:
+            try:
+                self._watcher.wait_for(self.cfg.required, 1.0)
+                break
+            except ServicesMissing as exc:
+                detail = f"waiting for services: {', '.join(exc.missing)}"
+                log.info(detail)
+                self._publish_state(force=True, detail=detail)
+                if time.monotonic() > deadline or stop.is_set():
+                    self.machine = replace(self.machine, phase=fsm.Phase.FAILED,
+                                               detail=f"services missing after {self.cfg.wait_services_s:.0f} s: "
+                                               f"{', '.join(exc.missing)}")
+                    self._publish_state(force=True)
+                    return self.machine
+        if self._home is None:
+            self._home = self._current_joints()
+        self._t0 = time.monotonic()
+        if self.cfg.autostart:
+            self.events.put(fsm.Start(t_s=time.monotonic()))
+        stop_sent = False
+        while self.machine.phase not in fsm.TERMINAL:
+            if stop.is_set() and not stop_sent:
+                self.events.put(fsm.Stop(reason="orchestrator interrupted", t_s=time.monotonic()))
+                stop_sent = True
+            try:
+                ev = self.events.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self._event_pub.put(FsmEvent(_now_ns(), ev.name, getattr(ev, "message", "") or "", "orchestrator"))
+            self.machine, cmds = fsm.step(self.machine, ev)
+            self._publish_state(event=ev.name)
+            for c in cmds:
+                self._dispatch(c)
+        self.stats.wall_s = time.monotonic() - self._t0
+        return self.machine
+
+    def _publish_state(self, *, force: bool = False, event: str = "", detail: str | None = None) -> None:
+        m = self.machine
+        key = (m.phase.value, m.sub)
+        if key == self._last_key and not force:
+            return
+        prev = self._last_key[0]
+        self._last_key = key
+        msg = FsmState(stamp_ns=_now_ns(), state=m.phase.value, previous=prev, event=event,
+                       apple_id=None if m.current is None else m.current.apple_id,
+                       detail=detail if detail is not None else (m.sub if m.phase not in fsm.TERMINAL else m.detail),
+                       attempts=m.attempts, placed=m.placed)
+        self._state_pub.put(msg)
+        if self.on_transition is not None:
+            self.on_transition(msg)
+
+    def _dispatch(self, c: fsm.Command) -> None:
+        if isinstance(c, fsm.RecordAttempt):
+            self._record(c)
+        elif isinstance(c, fsm.StopArm):
+            threading.Thread(target=self._stop_arm, args=(c.reason,), daemon=True).start()
+        else:
+            self._work.put(c)
+
+    # ---------------------------------------------------------------- commands
+    def _worker(self) -> None:
+        while True:
+            c = self._work.get()
+            if c is None or self._closing.is_set():
+                return
+            try:
+                ev = self._run(c)
+            except (TransportError, MessageError) as exc:
+                ev = self._failed(c, str(exc))
+            self.events.put(ev)
+
+    def _failed(self, c: fsm.Command, message: str) -> fsm.Event:
+        t = time.monotonic()
+        cid = c.cid  # type: ignore[attr-defined]
+        if isinstance(c, fsm.OpenGripper | fsm.CloseGripper):
+            return fsm.GripperDone(cid=cid, ok=False, message=message, t_s=t)
+        if isinstance(c, fsm.PlanHome | fsm.PlanApple | fsm.PlanBox):
+            return fsm.PlanDone(cid=cid, ok=False, error="unavailable", message=message, t_s=t)
+        if isinstance(c, fsm.Execute):
+            return fsm.ExecuteDone(cid=cid, ok=False, status="timeout", message=message, t_s=t)
+        if isinstance(c, fsm.UpdateScene):
+            return fsm.SceneUpdated(cid=cid, ok=False, message=message, t_s=t)
+        return fsm.AppleReceived(cid=cid, ok=False, message=message, t_s=t)
+
+    def _rid(self, c: fsm.Command, suffix: str = "") -> str:
+        return f"{self.ks.robot_id}-{c.cid}{suffix}"  # type: ignore[attr-defined]
+
+    def _current_joints(self) -> np.ndarray:
+        if self._joints is not None:
+            return self._joints
+        js = self._joint_sub.get() or self._joint_sub.wait(10.0)
+        return np.asarray(js.position_rad, float)
+
+    def _run(self, c: fsm.Command) -> fsm.Event:
+        to = self.cfg.timeouts
+        if isinstance(c, fsm.OpenGripper | fsm.CloseGripper):
+            opening = isinstance(c, fsm.OpenGripper)
+            cmd = GripperCommand(self._rid(c), "open" if opening else "close",
+                                 width_m=None if opening else c.width_m)  # type: ignore[union-attr]
+            rep = query(self.session, self.ks.arm_gripper, cmd, GripperReply, to.gripper_s)
+            detected = bool(rep.state and rep.state.object_detected)
+            self.stats.robot_s += rep.duration_s
+            return fsm.GripperDone(cid=c.cid, ok=rep.success, object_detected=detected, duration_s=rep.duration_s,
+                                   message=rep.message, t_s=time.monotonic())
+        if isinstance(c, fsm.PlanHome):
+            start = self._current_joints()
+            assert self._home is not None
+            if float(np.max(np.abs(start - self._home))) < 1e-3:
+                self._plans["home"] = []
+                return fsm.PlanDone(cid=c.cid, ok=True, message="already home", t_s=time.monotonic())
+            return self._plan(c, "home", PlanRequest(self._rid(c), start, target_kind="joints", joints_rad=self._home,
+                                                     planner=self.cfg.planner, timeout_s=self.cfg.plan_timeout_s,
+                                                     speed_scale=self.cfg.speed_scale))
+        if isinstance(c, fsm.PlanApple):
+            self._held_radius_m = c.apple.radius_m
+            return self._plan(c, "apple", PlanRequest(self._rid(c), self._current_joints(), target_kind="apple",
+                                                      apple_id=c.apple.apple_id, planner=self.cfg.planner,
+                                                      timeout_s=self.cfg.plan_timeout_s,
+                                                      speed_scale=self.cfg.speed_scale))
+        if isinstance(c, fsm.PlanBox):
+            return self._plan(c, "box", PlanRequest(self._rid(c), self._current_joints(), target_kind="box",
+                                                    planner=self.cfg.planner, timeout_s=self.cfg.plan_timeout_s,
+                                                    speed_scale=self.cfg.speed_scale,
+                                                    options={"held_apple_radius_m": self._held_radius_m}))
+        if isinstance(c, fsm.Execute):
+            return self._execute(c)
+        if isinstance(c, fsm.UpdateScene):
+            t0 = time.perf_counter()
+            rep = query(self.session, self.ks.perception_update_scene, SceneUpdateRequest(self._rid(c)),
+                        SceneUpdateSummary, to.scene_s)
+            wall_ms = (time.perf_counter() - t0) * 1e3
+            timings = rep.timings_ms or {}
+            update_ms = timings.get("total_excl_capture", timings.get("total", wall_ms))
+            self._joints = None  # re-read after anything that may have moved
+            if rep.success:
+                self.stats.scene_updates.append((float(update_ms), int(rep.n_apples)))
+            if self.cfg.judge and rep.success:
+                self._truth_at_scene = self._truth()
+            return fsm.SceneUpdated(cid=c.cid, ok=rep.success, n_apples=rep.n_apples, update_ms=float(update_ms),
+                                    message=rep.message, t_s=time.monotonic())
+        if isinstance(c, fsm.GetApplePose):
+            rep = query(self.session, self.ks.perception_apple_pose, ApplePoseRequest(self._rid(c)), ApplePoseReply,
+                        to.apple_pose_s)
+            apple = None
+            if rep.success and rep.apple is not None:
+                d = rep.apple
+                apple = fsm.Apple(d.apple_id, tuple(float(x) for x in d.centre_world_m), float(d.radius_m),
+                                  float(d.distance_to_camera_m), float(d.confidence))
+            return fsm.AppleReceived(cid=c.cid, ok=True, apple=apple, remaining=rep.remaining if apple else 0,
+                                     message=rep.message, t_s=time.monotonic())
+        raise TypeError(f"the runner cannot execute {c!r}")
+
+    def _plan(self, c: fsm.Command, name: str, req: PlanRequest) -> fsm.Event:
+        t0 = time.perf_counter()
+        rep = query(self.session, self.ks.planner_plan, req, PlanReply, self.cfg.timeouts.plan_s)
+        wall = time.perf_counter() - t0
+        self.stats.planning_s += wall
+        if rep.success:
+            self._plans[name] = list(rep.segments or [])
+        else:
+            self._plans.pop(name, None)
+        return fsm.PlanDone(cid=c.cid, ok=rep.success, error=rep.error.value if not rep.success else "",  # type: ignore[attr-defined]
+                            message=rep.message, plan_time_s=wall, t_s=time.monotonic())
+
+    def _execute(self, c: fsm.Execute) -> fsm.Event:
+        segs = self._plans.get(c.plan, [])
+        if c.part == "after_grasp":
+            segs = [s for s in segs if s.label.startswith("retreat")]
+        elif c.part == "before_grasp":
+            segs = [s for s in segs if not s.label.startswith("retreat")]
+        total, hard, soft = 0.0, 0, 0
+        for i, seg in enumerate(segs):
+            rid = self._rid(c, f".{i}")
+            with self._hb_lock:
+                self._hb_rid = rid
+            try:
+                timeout = seg.duration_s * self.cfg.timeouts.execute_factor + self.cfg.timeouts.execute_margin_s
+                rep = query(self.session, self.ks.arm_execute,
+                            ExecuteRequest(rid, seg, heartbeat_timeout_s=self.cfg.heartbeat_timeout_s),
+                            ExecuteReply, timeout)
+            finally:
+                with self._hb_lock:
+                    self._hb_rid = None
+            total += rep.duration_s
+            self.stats.robot_s += rep.duration_s
+            contacts = list(rep.contacts or [])
+            self._contacts.extend(contacts)
+            hard += sum(1 for k in contacts if k.hard)
+            soft += sum(1 for k in contacts if not k.hard)
+            if rep.final_state is not None:
+                self._joints = np.asarray(rep.final_state.position_rad, float)
+            if rep.status != ExecuteStatus.SUCCEEDED:
+                self._joints = None
+                return fsm.ExecuteDone(cid=c.cid, ok=False, status=rep.status.value, duration_s=total,
+                                       hard_contacts=hard, soft_contacts=soft,
+                                       message=f"{seg.label}: {rep.message}", t_s=time.monotonic())
+        return fsm.ExecuteDone(cid=c.cid, ok=True, status="succeeded", duration_s=total, hard_contacts=hard,
+                               soft_contacts=soft, t_s=time.monotonic())
+
+    def _heartbeats(self) -> None:
+        while not self._closing.wait(self.cfg.heartbeat_period_s):
+            with self._hb_lock:
+                rid = self._hb_rid
+            if rid is not None:
+                self._hb_pub.put(Heartbeat("orchestrator", _now_ns(), rid))
+
+    def _stop_arm(self, reason: str) -> None:
+        try:
+            query(self.session, self.ks.arm_stop, StopRequest(reason), StopReply, self.cfg.timeouts.stop_s)
+        except TransportError as exc:
+            log.warning("arm stop failed: %s", exc)
+        self._joints = None
+
+    def _truth(self) -> SimGroundTruth | None:
+        try:
+            return query(self.session, self.ks.sim_ground_truth, SimRequest(action="ground_truth"), SimGroundTruth,
+                         self.cfg.timeouts.truth_s)
+        except TransportError as exc:
+            log.warning("no ground truth from the twin: %s", exc)
+            return None
+
+    def _record(self, rec: fsm.RecordAttempt) -> None:
+        now = self._truth() if self.cfg.judge else None
+        scene_id = self.cfg.scene_id or (now.scene_id if now is not None else "")
+        attempt = build_attempt(rec, scene_id=scene_id, contacts=self._contacts,
+                                judgement=judge(rec, self._truth_at_scene, now) if self.cfg.judge else None)
+        self._contacts = []
+        self.attempts.append(attempt)
+        self._attempt_pub.put(attempt)
+        if self._log is not None:
+            self._log.write(attempt)
+        if self.on_attempt is not None:
+            self.on_attempt(attempt)

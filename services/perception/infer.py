@@ -1,0 +1,337 @@
+"""Inference API of the segmentation model: ``Segmenter(weights).infer(rgb) -> SegmentationResult``.
+
+Post-processing (pure functions below, shared by the torch and ONNX backends):
+
+1. ``confidence`` = max softmax probability per pixel; a pixel gets the arg-max class ``c`` only if
+   its probability reaches ``thresholds[c]`` (thesis defaults: apple 0.5, branch 0.33,
+   metal_wire 0.1, background 0.1); every other pixel is LEAVES ("leaves/other").
+2. Apple instances (Panoptic-DeepLab grouping): peaks of the 1/4-resolution centre heatmap
+   (3x3-cell max-pool NMS over a ``nms_kernel`` window, score >= ``centre_threshold``, at most
+   ``max_instances``); every APPLE pixel votes for the centre ``pixel + offset`` and joins the
+   nearest peak, so two touching apples with two centres separate. Instances smaller than
+   ``min_instance_px`` are dropped from ``instance_map`` (their pixels stay APPLE). If the
+   heatmap has no peak at all, connected components of the apple mask are the instances.
+   An instance's score is its centre score times its mean pixel confidence.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as nnf
+from pomona.common.messages import PixelClass
+from pomona.services.perception.model import (
+    OFFSET_SCALE_PX,
+    STRIDE_MULTIPLE,
+    PomonaSegNet,
+    build_model,
+)
+
+CHECKPOINT_FORMAT = "pomona-segnet-v1"
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "pomona_segnet.pt"
+"""The shipped weights (see models/README.md). Override with the env var POMONA_SEG_WEIGHTS."""
+
+THESIS_THRESHOLDS: dict[PixelClass, float] = {
+    PixelClass.APPLE: 0.5,
+    PixelClass.BRANCH: 0.33,
+    PixelClass.METAL_WIRE: 0.1,
+    PixelClass.BACKGROUND: 0.1,
+}
+
+
+class InstanceMask(NamedTuple):
+    id: int
+    mask: np.ndarray  # bool (H, W)
+    score: float
+
+
+@dataclass
+class SegmentationResult:
+    class_map: np.ndarray  # uint8 (H, W), PixelClass values
+    confidence: np.ndarray  # float32 (H, W), max softmax probability
+    instance_map: np.ndarray  # int32 (H, W), apple instance id, -1 none
+    instances: list[InstanceMask] = field(default_factory=list)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class GroupingParams:
+    centre_threshold: float = 0.1
+    nms_kernel: int = 7  # cells at 1/4 resolution
+    max_instances: int = 64
+    min_instance_px: int = 30
+
+
+class InferenceError(ValueError):
+    """Bad input to the segmenter (names what was expected)."""
+
+
+def resolve_thresholds(thresholds: dict[PixelClass | int | str, float] | None) -> np.ndarray:
+    """Per-class probability thresholds as an array indexed by PixelClass (LEAVES gets 0)."""
+    out = np.zeros(len(PixelClass), np.float32)
+    for c, v in THESIS_THRESHOLDS.items():
+        out[int(c)] = v
+    for key, value in (thresholds or {}).items():
+        if isinstance(key, str):
+            try:
+                cls = PixelClass[key.upper()]
+            except KeyError as e:
+                raise InferenceError(f"unknown class {key!r} in thresholds; expected one of "
+                                     f"{[c.name.lower() for c in PixelClass]}") from e
+        else:
+            cls = PixelClass(int(key))
+        if not 0.0 <= float(value) <= 1.0:
+            raise InferenceError(f"threshold for {cls.name.lower()} must be in [0, 1], got {value}")
+        out[int(cls)] = float(value)
+    return out
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load_checkpoint(path: str | os.PathLike[str]) -> tuple[PomonaSegNet, dict]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"segmentation weights not found: {path} (expected a {CHECKPOINT_FORMAT} .pt file)")
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise InferenceError(f"{path} is not a {CHECKPOINT_FORMAT} checkpoint")
+    model = build_model(ckpt["config"])
+    model.load_state_dict(ckpt["state_dict"])
+    model.eval()
+    return model, ckpt
+
+
+def check_rgb(rgb: np.ndarray) -> None:
+    if not isinstance(rgb, np.ndarray) or rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        got = f"{type(rgb).__name__} {getattr(rgb, 'dtype', '')} {getattr(rgb, 'shape', '')}"
+        raise InferenceError(f"rgb: expected a uint8 array of shape (H, W, 3), got {got}")
+    if rgb.shape[0] < 16 or rgb.shape[1] < 16:
+        raise InferenceError(f"rgb: expected at least 16x16 pixels, got {rgb.shape[:2]}")
+
+
+def pad_to_multiple(rgb: np.ndarray, m: int = STRIDE_MULTIPLE) -> np.ndarray:
+    h, w = rgb.shape[:2]
+    ph, pw = (-h) % m, (-w) % m
+    if ph == 0 and pw == 0:
+        return rgb
+    return cv2.copyMakeBorder(rgb, 0, ph, 0, pw, cv2.BORDER_REFLECT_101)
+
+
+def semantic_from_logits(logits: torch.Tensor, thresholds: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """(C, H, W) logits -> (class_map uint8, confidence float32), thresholds applied."""
+    prob = torch.softmax(logits.float(), dim=0)
+    conf, cls = prob.max(dim=0)
+    thr = torch.from_numpy(thresholds)[cls]
+    cls = torch.where(conf >= thr, cls, torch.zeros_like(cls))
+    return cls.to(torch.uint8), conf
+
+
+def find_centres(heat_logits: torch.Tensor, params: GroupingParams) -> tuple[torch.Tensor, torch.Tensor]:
+    """(1, h, w) heatmap logits -> (K, 2) peak cells (y, x) and (K,) scores."""
+    heat = torch.sigmoid(heat_logits.float())[None]
+    k = params.nms_kernel
+    pooled = nnf.max_pool2d(heat, k, stride=1, padding=k // 2)
+    keep = (heat == pooled) & (heat >= params.centre_threshold)
+    scores = heat[keep]
+    idx = torch.nonzero(keep[0, 0])
+    if scores.numel() > params.max_instances:
+        top = torch.topk(scores, params.max_instances).indices
+        scores, idx = scores[top], idx[top]
+    return idx, scores
+
+
+def group_instances(
+    class_map: torch.Tensor,
+    confidence: torch.Tensor,
+    heat_logits: torch.Tensor,
+    offset: torch.Tensor,
+    params: GroupingParams,
+) -> tuple[np.ndarray, list[InstanceMask]]:
+    """Assign APPLE pixels to centre peaks. Shapes: class_map (H, W); heat (1, h, w); offset (2, h, w)."""
+    h_full, w_full = class_map.shape
+    instance_map = np.full((h_full, w_full), -1, np.int32)
+    apple = class_map == int(PixelClass.APPLE)
+    ys, xs = torch.nonzero(apple, as_tuple=True)
+    if ys.numel() == 0:
+        return instance_map, []
+    stride_y = h_full / heat_logits.shape[-2]
+    stride_x = w_full / heat_logits.shape[-1]
+    centres, cscores = find_centres(heat_logits, params)
+    if centres.shape[0] == 0:
+        return _components_as_instances(apple.numpy(), confidence.numpy(), params)
+    cy = (ys.float() / stride_y).long().clamp_(0, offset.shape[-2] - 1)
+    cx = (xs.float() / stride_x).long().clamp_(0, offset.shape[-1] - 1)
+    vote_y = ys.float() + offset[0, cy, cx] * OFFSET_SCALE_PX
+    vote_x = xs.float() + offset[1, cy, cx] * OFFSET_SCALE_PX
+    centre_y = (centres[:, 0].float() + 0.5) * stride_y
+    centre_x = (centres[:, 1].float() + 0.5) * stride_x
+    d2 = (vote_y[:, None] - centre_y[None]) ** 2 + (vote_x[:, None] - centre_x[None]) ** 2
+    owner = d2.argmin(dim=1)
+    counts = torch.bincount(owner, minlength=centres.shape[0])
+    conf_sum = torch.bincount(owner, weights=confidence[ys, xs].double(), minlength=centres.shape[0])
+    keep = counts >= params.min_instance_px
+    new_id = torch.full((centres.shape[0],), -1, dtype=torch.long)
+    new_id[keep] = torch.arange(int(keep.sum()))
+    ids = new_id[owner]
+    instance_map[ys.numpy(), xs.numpy()] = ids.numpy().astype(np.int32)
+    instances = []
+    for k in torch.nonzero(keep)[:, 0].tolist():
+        score = float(cscores[k]) * float(conf_sum[k] / counts[k])
+        instances.append(InstanceMask(int(new_id[k]), instance_map == int(new_id[k]), score))
+    return instance_map, instances
+
+
+def _components_as_instances(
+    apple: np.ndarray, confidence: np.ndarray, params: GroupingParams
+) -> tuple[np.ndarray, list[InstanceMask]]:
+    n, labels = cv2.connectedComponents(apple.astype(np.uint8), connectivity=8)
+    instance_map = np.full(apple.shape, -1, np.int32)
+    instances: list[InstanceMask] = []
+    for lab in range(1, n):
+        mask = labels == lab
+        if int(mask.sum()) < params.min_instance_px:
+            continue
+        iid = len(instances)
+        instance_map[mask] = iid
+        instances.append(InstanceMask(iid, mask, 0.5 * float(confidence[mask].mean())))
+    return instance_map, instances
+
+
+def postprocess(
+    outputs: dict[str, torch.Tensor],
+    thresholds: np.ndarray,
+    params: GroupingParams,
+    size_hw: tuple[int, int],
+) -> SegmentationResult:
+    """Raw network outputs of ONE image (batch dim 1) -> SegmentationResult cropped to ``size_hw``."""
+    h, w = size_hw
+    logits = outputs["semantic"][0, :, :h, :w]
+    class_map, conf = semantic_from_logits(logits, thresholds)
+    hh = round(outputs["heatmap"].shape[-2] * h / outputs["semantic"].shape[-2])
+    ww = round(outputs["heatmap"].shape[-1] * w / outputs["semantic"].shape[-1])
+    heat = outputs["heatmap"][0, :, :hh, :ww]
+    offset = outputs["offset"][0, :, :hh, :ww].float()
+    instance_map, instances = group_instances(class_map, conf, heat, offset, params)
+    return SegmentationResult(
+        class_map=class_map.numpy(),
+        confidence=conf.numpy().astype(np.float32, copy=False),
+        instance_map=instance_map,
+        instances=instances,
+    )
+
+
+class Segmenter:
+    """Loads a checkpoint and segments RGB images.
+
+    ``device``: 'cpu' or 'cuda' (torch backend). ``backend='onnx'`` runs an exported model with
+    onnxruntime instead (``onnx_path``, exported by :func:`export_onnx` if missing).
+    """
+
+    def __init__(
+        self,
+        weights_path: str | os.PathLike[str] | None = None,
+        device: str = "cpu",
+        thresholds: dict[PixelClass | int | str, float] | None = None,
+        grouping: GroupingParams | None = None,
+        backend: str = "torch",
+        onnx_path: str | os.PathLike[str] | None = None,
+        num_threads: int | None = None,
+    ) -> None:
+        path = Path(weights_path or os.environ.get("POMONA_SEG_WEIGHTS") or DEFAULT_WEIGHTS)
+        if backend not in ("torch", "onnx"):
+            raise InferenceError(f"backend: expected 'torch' or 'onnx', got {backend!r}")
+        if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+            raise InferenceError(f"device: expected 'cpu' or 'cuda', got {device!r}")
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise InferenceError("device 'cuda' asked for, but torch sees no CUDA device")
+        if num_threads is not None:
+            torch.set_num_threads(num_threads)
+        self.model, self.checkpoint = load_checkpoint(path)
+        self.weights_path = path
+        self.model_name = path.stem
+        self.sha256 = sha256_file(path)
+        self.thresholds = resolve_thresholds(thresholds)
+        self.grouping = grouping or GroupingParams()
+        self.device = torch.device(device)
+        self.backend = backend
+        self._ort = None
+        if backend == "torch":
+            self.model = self.model.to(self.device).to(memory_format=torch.channels_last)
+        else:
+            onnx_file = Path(onnx_path) if onnx_path else path.with_suffix(".onnx")
+            if not onnx_file.is_file():
+                export_onnx(self.model, onnx_file)
+            self._ort = _onnx_session(onnx_file, num_threads)
+
+    def forward(self, rgb: np.ndarray) -> dict[str, torch.Tensor]:
+        """Raw network outputs for one padded uint8 image (CPU tensors)."""
+        if self._ort is not None:
+            x = (rgb.astype(np.float32) / 127.5 - 1.0).transpose(2, 0, 1)[None]
+            sem, heat, off = self._ort.run(None, {"image": np.ascontiguousarray(x)})
+            return {"semantic": torch.from_numpy(sem), "heatmap": torch.from_numpy(heat), "offset": torch.from_numpy(off)}
+        with torch.inference_mode():
+            x = torch.from_numpy(rgb).to(self.device).permute(2, 0, 1)[None].float()
+            x = (x / 127.5 - 1.0).contiguous(memory_format=torch.channels_last)
+            out = self.model(x)
+            return {k: v.float().cpu().contiguous() for k, v in out.items()}
+
+    def infer(self, rgb: np.ndarray) -> SegmentationResult:
+        import time
+
+        check_rgb(rgb)
+        t0 = time.perf_counter()
+        padded = pad_to_multiple(rgb)
+        out = self.forward(padded)
+        t1 = time.perf_counter()
+        with torch.inference_mode():
+            res = postprocess(out, self.thresholds, self.grouping, rgb.shape[:2])
+        t2 = time.perf_counter()
+        res.timings_ms = {"network_ms": 1e3 * (t1 - t0), "postprocess_ms": 1e3 * (t2 - t1)}
+        return res
+
+
+class _OnnxWrapper(torch.nn.Module):
+    def __init__(self, model: PomonaSegNet) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        out = self.model(image)
+        return out["semantic"], out["heatmap"], out["offset"]
+
+
+def export_onnx(model: PomonaSegNet, path: str | os.PathLike[str], height: int = 480, width: int = 640) -> Path:
+    """Export to ONNX (input 'image' float (1, 3, H, W) in [-1, 1]; the shape is fixed at export)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    wrapper = _OnnxWrapper(model.eval()).cpu()
+    x = torch.zeros(1, 3, height, width)
+    torch.onnx.export(
+        wrapper, (x,), str(path), input_names=["image"], output_names=["semantic", "heatmap", "offset"],
+        opset_version=17, dynamo=False,
+    )
+    return path
+
+
+def _onnx_session(path: Path, num_threads: int | None):
+    try:
+        import onnxruntime as ort
+    except ImportError as e:  # optional extra
+        raise InferenceError("backend 'onnx' needs onnxruntime (pip install 'pomona[onnx]')") from e
+    opts = ort.SessionOptions()
+    if num_threads:
+        opts.intra_op_num_threads = num_threads
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])

@@ -1,0 +1,228 @@
+"""Fast collision checking with coal through pinocchio (the planner's inner loop).
+
+All hard voxels sit in one coal ``OcTree``; apples are spheres plus petiole cylinders; the platform is a
+box; the robot is the capsules and boxes of ``robot_model``. Obstacle pairs use coal's security margin
+as padding (``pad_m``), which is what makes discrete edge checks safe: an edge is sampled so that no
+robot point moves more than ``2 * pad_m - 2 * validator_margin_m`` between samples (a Lipschitz bound
+over the joints), so every intermediate pose keeps the validator's margin. A whole edge (or a whole
+path) is checked in one call to ``pinocchio.computeCollisionsInParallel`` over a GeometryPool.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+from pomona.common import robot as robot_lib
+from pomona.common import robot_description as rd
+from pomona.services.planner import robot_model as rm
+from pomona.services.planner.scene import PlanningScene
+
+LOWER = rd.lower_limits_rad()
+UPPER = rd.upper_limits_rad()
+FIXED_LINKS = ("base_link", "shoulder_link")  # they never move relative to the platform
+
+
+@dataclass(frozen=True)
+class CheckerConfig:
+    pad_m: float = 0.008  # security margin on every robot-obstacle pair
+    coarse_pad_m: float = 0.04  # first pass: a free edge at this margin is free at sparse samples
+    self_pad_m: float = 0.008  # security margin on self-collision pairs
+    validator_margin_m: float = 0.002  # clearance the sampled edge must keep between samples
+    attached_radius_m: float = 0.0  # > 0: an apple of this radius is held at tool_frame
+
+    @property
+    def step_m(self) -> float:
+        """Largest Cartesian displacement (bound) between consecutive samples of an edge."""
+        return 2.0 * (self.pad_m - self.validator_margin_m)
+
+    @property
+    def coarse_step_m(self) -> float:
+        return 2.0 * (self.coarse_pad_m - self.validator_margin_m)
+
+    def __post_init__(self) -> None:
+        if not self.coarse_pad_m >= self.pad_m > self.validator_margin_m >= 0:
+            raise ValueError("need coarse_pad_m >= pad_m > validator_margin_m >= 0")
+
+
+@lru_cache(maxsize=1)
+def _model() -> pin.Model:
+    return robot_lib.build_model()
+
+
+class CollisionChecker:
+    """Collision checker for one scene and one target apple (which is left out of the obstacles)."""
+
+    def __init__(self, scene: PlanningScene, target_apple_id: int | None = None,
+                 config: CheckerConfig | None = None) -> None:
+        self.scene = scene
+        self.target_apple_id = target_apple_id
+        self.config = config or CheckerConfig()
+        self.model = _model()
+        self.data = self.model.createData()
+        gm = robot_lib.build_geometry_model(self.model, self_collision=False)
+        robot_ids = {gm.geometryObjects[i].name: i for i in range(gm.ngeoms)}
+        shapes = robot_lib.collision_shapes_local()
+        attached_id = None
+        if self.config.attached_radius_m > 0:
+            tool = self.model.frames[self.model.getFrameId("tool_frame")]
+            attached_id = gm.addGeometryObject(pin.GeometryObject(
+                "attached_apple", tool.parentJoint, tool.placement, coal.Sphere(self.config.attached_radius_m)))
+        env_ids: list[tuple[int, bool]] = []  # (geometry id, is_platform)
+        res = scene.config.resolution_m
+        voxels = scene.hard_voxels_excluding(target_apple_id)
+        self.n_voxels = int(voxels.shape[0])
+        if self.n_voxels:
+            octree = coal.makeOctree(np.ascontiguousarray(voxels, dtype=np.float64), res)
+            env_ids.append((gm.addGeometryObject(pin.GeometryObject("hard_voxels", 0, pin.SE3.Identity(), octree)),
+                            False))
+        apple_voxels = apple_occupancy(scene, target_apple_id)
+        if apple_voxels.shape[0]:
+            octree = coal.makeOctree(np.ascontiguousarray(apple_voxels), res)
+            env_ids.append((gm.addGeometryObject(pin.GeometryObject("apples", 0, pin.SE3.Identity(), octree)),
+                            False))
+        mesh = static_cell_mesh(scene)
+        env_ids.append((gm.addGeometryObject(pin.GeometryObject("static_cell", 0, pin.SE3.Identity(), mesh)), True))
+        env_pairs, self_pairs = [], []
+        for name, rid in robot_ids.items():
+            for eid, is_platform in env_ids:
+                if not (is_platform and shapes[rid].link in FIXED_LINKS):
+                    env_pairs.append((rid, eid))
+        for a, b in robot_lib.self_collision_pairs(shapes):
+            self_pairs.append((robot_ids[shapes[a].name], robot_ids[shapes[b].name]))
+        if attached_id is not None:
+            env_pairs += [(attached_id, eid) for eid, _ in env_ids]
+            self_pairs += [(rid, attached_id) for rid, s in enumerate(shapes)
+                           if s.link in ("base_link", "shoulder_link", "arm_link", "forearm_link")]
+        for a, b in env_pairs + self_pairs:
+            gm.addCollisionPair(pin.CollisionPair(a, b))
+        self.geom_model = gm
+        self.geom_data = pin.GeometryData(gm)
+        n_env = len(env_pairs)
+        fine = [self.config.pad_m] * n_env + [self.config.self_pad_m] * len(self_pairs)
+        coarse = [self.config.coarse_pad_m] * n_env + [self.config.self_pad_m] * len(self_pairs)
+        for i, m in enumerate(fine):
+            self.geom_data.collisionRequests[i].security_margin = m
+        self.pool = pin.GeometryPool(self.model, gm, 1)
+        self.coarse_pool = pin.GeometryPool(self.model, gm, 1)
+        for i in range(len(fine)):
+            self.pool.getGeometryData(0).collisionRequests[i].security_margin = fine[i]
+            self.coarse_pool.getGeometryData(0).collisionRequests[i].security_margin = coarse[i]
+        self.n_checks = 0
+
+    # ---------------------------------------------------------------- configurations
+    @staticmethod
+    def within_limits(q: np.ndarray) -> bool:
+        return bool(np.all(q >= LOWER) and np.all(q <= UPPER))
+
+    def in_collision(self, q: np.ndarray) -> bool:
+        """True if ``q`` collides (with padding) or breaks a joint limit."""
+        self.n_checks += 1
+        if not self.within_limits(q):
+            return True
+        return bool(pin.computeCollisions(self.model, self.data, self.geom_model, self.geom_data,
+                                          np.asarray(q, dtype=np.float64), True))
+
+    def colliding_pairs(self, q: np.ndarray) -> list[tuple[str, str]]:
+        """Names of colliding pairs at ``q`` (diagnostics)."""
+        pin.computeCollisions(self.model, self.data, self.geom_model, self.geom_data, np.asarray(q, float), False)
+        out = []
+        for k, cp in enumerate(self.geom_model.collisionPairs):
+            if self.geom_data.collisionResults[k].isCollision():
+                out.append((self.geom_model.geometryObjects[cp.first].name,
+                            self.geom_model.geometryObjects[cp.second].name))
+        return out
+
+    def batch_free(self, qs: np.ndarray, coarse: bool = False) -> bool:
+        """True if every configuration in ``qs`` (n, 6) is free and within limits (one call)."""
+        qs = np.asarray(qs, dtype=np.float64)
+        self.n_checks += qs.shape[0]
+        if not (np.all(qs >= LOWER) and np.all(qs <= UPPER)):
+            return False
+        pool = self.coarse_pool if coarse else self.pool
+        res = pin.computeCollisionsInParallel(1, pool, np.asfortranarray(qs.T), True, True)
+        return not bool(np.any(res))
+
+    # ---------------------------------------------------------------- edges and paths
+    def edge_samples(self, qa: np.ndarray, qb: np.ndarray, include_start: bool = False,
+                     step_m: float | None = None) -> np.ndarray:
+        d = float(rm.displacement_bound_m(qb - qa))
+        n = max(1, int(np.ceil(d / (step_m or self.config.step_m))))
+        t = np.arange(0 if include_start else 1, n + 1) / n
+        return qa + t[:, None] * (qb - qa)
+
+    def path_samples(self, path: np.ndarray, step_m: float | None = None) -> np.ndarray:
+        path = np.asarray(path, float)
+        parts = [path[:1]] + [self.edge_samples(path[i], path[i + 1], step_m=step_m) for i in range(len(path) - 1)]
+        return np.concatenate(parts)
+
+    def path_free(self, path: np.ndarray) -> bool:
+        """Every waypoint and every edge of a piecewise-linear joint path, in one or two calls.
+
+        First at the coarse margin with sparse samples (certifies paths far from obstacles), then,
+        only if that fails, at the fine margin with dense samples.
+        """
+        path = np.asarray(path, float)
+        if self.batch_free(self.path_samples(path, self.config.coarse_step_m), coarse=True):
+            return True
+        return self.batch_free(self.path_samples(path))
+
+    def edge_free(self, qa: np.ndarray, qb: np.ndarray) -> bool:
+        """Is the straight joint-space edge qa -> qb free (both ends included)?"""
+        return self.path_free(np.stack([np.asarray(qa, float), np.asarray(qb, float)]))
+
+
+def apple_occupancy(scene: PlanningScene, target_apple_id: int | None) -> np.ndarray:
+    """Voxel centres covering every non-target apple sphere and petiole (a superset: a voxel is kept
+    when its centre is within radius + half the voxel diagonal)."""
+    res = scene.config.resolution_m
+    grow = res * np.sqrt(3.0) / 2.0
+    out = []
+    for a in scene.apples.values():
+        if a.apple_id == target_apple_id:
+            continue
+        r = a.radius_m + grow
+        lo = np.floor((a.centre_base_m - r) / res).astype(int)
+        hi = np.floor((a.centre_base_m + r) / res).astype(int)
+        g = np.stack(np.meshgrid(*[np.arange(lo[k], hi[k] + 1) for k in range(3)], indexing="ij"), -1).reshape(-1, 3)
+        c = (g + 0.5) * res
+        out.append(c[np.linalg.norm(c - a.centre_base_m, axis=1) <= r])
+        n = max(2, int(np.ceil(np.linalg.norm(a.petiole_p1_base_m - a.petiole_p0_base_m) / (res / 2))))
+        seg = a.petiole_p0_base_m + np.linspace(0, 1, n)[:, None] * (a.petiole_p1_base_m - a.petiole_p0_base_m)
+        rp = scene.config.petiole_radius_m + grow
+        offs = np.stack(np.meshgrid(*[np.arange(-2, 3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        cand = ((np.floor(seg / res).astype(int)[:, None, :] + offs[None]).reshape(-1, 3) + 0.5) * res
+        cand = np.unique(cand, axis=0)
+        v = a.petiole_p1_base_m - a.petiole_p0_base_m
+        t = np.clip((cand - a.petiole_p0_base_m) @ v / (v @ v), 0.0, 1.0)
+        dist = np.linalg.norm(cand - (a.petiole_p0_base_m + t[:, None] * v), axis=1)
+        out.append(cand[dist <= rp])
+    return np.unique(np.concatenate(out), axis=0) if out else np.zeros((0, 3))
+
+
+_BOX_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
+_BOX_TRIANGLES = np.array([
+    [0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+    [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+
+
+def static_cell_mesh(scene: PlanningScene) -> coal.BVHModelOBBRSS:
+    """The cell's fixed boxes (platform, ground, collection box) as one triangle BVH, in base_link."""
+    T = np.linalg.inv(np.asarray(scene.config.base_pose_world))
+    verts, tris = [], []
+    for k, box in enumerate(scene.config.static_boxes):
+        corners_world = np.array(box.centre_world_m) + _BOX_CORNERS * np.array(box.half_extents_m)
+        verts.append(corners_world @ T[:3, :3].T + T[:3, 3])
+        tris.append(_BOX_TRIANGLES + 8 * k)
+    mesh = coal.BVHModelOBBRSS()
+    v = np.ascontiguousarray(np.concatenate(verts))
+    t = np.ascontiguousarray(np.concatenate(tris))
+    mesh.beginModel(len(t), len(v))
+    mesh.addVertices(v)
+    mesh.addTriangles(t)
+    mesh.endModel()
+    return mesh

@@ -1,0 +1,263 @@
+"""The planner's pure core: a ``PlanProblem`` (request + scene + config) is built first, then solved.
+
+``Planner.solve`` returns the timed segments or raises ``PlanFailure`` carrying the PlanError and the
+problem. Per (scene, target, held apple) checkers and validators are cached.
+"""
+
+from __future__ import annotations
+
+import time
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pomona.common import frames
+from pomona.common import robot_description as rd
+from pomona.common.messages import JointTrajectory, PlanError, PlanRequest
+from pomona.services.planner import timing
+from pomona.services.planner.cartesian import straight_line
+from pomona.services.planner.checker import CheckerConfig, CollisionChecker
+from pomona.services.planner.goals import (
+    IkSolver,
+    IkTarget,
+    default_seeds,
+    out_of_reach,
+    pregrasp_target,
+    solve_many,
+)
+from pomona.services.planner.ompl_planner import PlanningFailed, plan_joint_path
+from pomona.services.planner.scene import PlanningScene
+from pomona.services.planner.soft_cost import leaf_cost
+from pomona.services.planner.validator import TrajectoryValidator
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    backoff_m: float = 0.10  # pre-grasp distance from the grasp along -approach
+    n_ik_random_seeds: int = 12
+    simplify: bool = True  # OMPL simplifySolution + our shortcut (off for the thesis baseline)
+    direct_first: bool = True  # try the straight joint-space edge before calling OMPL
+    timing: str = "optimal"  # optimal (per-edge optimal / TOPP-RA) | trapezoid (thesis baseline)
+    validate: bool = True
+    validator_resolution_m: float = 0.004
+    held_apple_radius_m: float = 0.045  # radius assumed for the apple on retreat and to the box
+    checker: CheckerConfig = field(default_factory=CheckerConfig)
+
+
+class PlanFailure(Exception):
+    def __init__(self, error: PlanError, message: str, problem: object = None) -> None:
+        super().__init__(f"{error.value}: {message}")
+        self.error = error
+        self.message = message
+        self.problem = problem
+
+
+@dataclass(frozen=True)
+class PlanProblem:
+    request: PlanRequest
+    scene: PlanningScene
+    config: PlannerConfig
+
+
+@dataclass
+class PlanResult:
+    segments: list[JointTrajectory]
+    timings_ms: dict[str, float]
+    info: dict[str, float]
+
+
+def build_problem(request: PlanRequest, scene: PlanningScene, config: PlannerConfig) -> PlanProblem:
+    """Validate a request against the scene (raises PlanFailure INVALID_REQUEST)."""
+    if not np.all(np.isfinite(request.start_rad)):
+        raise PlanFailure(PlanError.INVALID_REQUEST, "start_rad must be finite", request)
+    if request.target_kind == "apple" and request.apple_id not in scene.apples:
+        raise PlanFailure(PlanError.INVALID_REQUEST,
+                          f"apple_id {request.apple_id} is not in the planning scene (has {sorted(scene.apples)})",
+                          request)
+    if request.target_kind == "joints" and request.joints_rad is not None and not np.all(
+            np.isfinite(request.joints_rad)):
+        raise PlanFailure(PlanError.INVALID_REQUEST, "joints_rad must be finite", request)
+    from pomona.services.planner.ompl_planner import PLANNERS
+    if request.planner not in PLANNERS:
+        raise PlanFailure(PlanError.INVALID_REQUEST,
+                          f"unknown planner {request.planner!r}; expected one of {sorted(PLANNERS)}", request)
+    return PlanProblem(request, scene, config)
+
+
+class Planner:
+    """Holds caches for one scene; not thread-safe (the service serialises requests)."""
+
+    def __init__(self, scene: PlanningScene, config: PlannerConfig | None = None) -> None:
+        self.scene = scene
+        self.config = config or PlannerConfig()
+        self.ik = IkSolver()
+        self._checkers: dict[tuple[int | None, float], CollisionChecker] = {}
+        self._validators: dict[tuple[int | None, float], TrajectoryValidator] = {}
+
+    def checker(self, target: int | None, held_r: float = 0.0) -> CollisionChecker:
+        key = (target, held_r)
+        if key not in self._checkers:
+            cfg = CheckerConfig(**{**self.config.checker.__dict__, "attached_radius_m": held_r})
+            self._checkers[key] = CollisionChecker(self.scene, target, cfg)
+        return self._checkers[key]
+
+    def validator(self, target: int | None, held_r: float = 0.0) -> TrajectoryValidator:
+        key = (target, held_r)
+        if key not in self._validators:
+            self._validators[key] = TrajectoryValidator(self.scene, target, held_r,
+                                                        self.config.validator_resolution_m)
+        return self._validators[key]
+
+    @property
+    def n_checks(self) -> int:
+        return sum(c.n_checks for c in self._checkers.values())
+
+    # ------------------------------------------------------------------ the free-space move
+    def _free_path(self, checker: CollisionChecker, q0: np.ndarray, q1: np.ndarray, problem: PlanProblem,
+                   info: dict[str, float], deadline: float) -> np.ndarray:
+        cfg, req = problem.config, problem.request
+        if cfg.direct_first and checker.edge_free(q0, q1):
+            info["direct"] = info.get("direct", 0) + 1
+            return np.stack([q0, q1])
+        left = deadline - time.perf_counter()
+        if left <= 0:
+            raise PlanFailure(PlanError.TIMEOUT, "no time left for OMPL", problem)
+        try:
+            res = plan_joint_path(checker, q0, q1, req.planner, left, cfg.simplify,
+                                  seed=zlib.crc32(req.request_id.encode()) % 100000, problem=problem)
+        except PlanningFailed as exc:
+            raise PlanFailure(PlanError.TIMEOUT if exc.timeout else PlanError.NO_PATH, str(exc), problem) from exc
+        info["ompl"] = info.get("ompl", 0) + 1
+        info["simplify_rejected"] = info.get("simplify_rejected", 0) + int(res.simplify_rejected)
+        return res.path
+
+    def _time(self, checker: CollisionChecker, path: np.ndarray, label: str, problem: PlanProblem,
+              info: dict[str, float]) -> JointTrajectory:
+        s = problem.request.speed_scale
+        if problem.config.timing == "trapezoid" or len(path) == 2:
+            return timing.time_linear(path, s, label)
+        traj = timing.time_toppra(path, s, label)
+        if traj is not None and not timing.check_limits(traj, s) and checker.path_free(traj.positions_rad):
+            return traj
+        info["toppra_rejected"] = info.get("toppra_rejected", 0) + 1
+        return timing.time_linear(path, s, label)
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, problem: PlanProblem) -> PlanResult:
+        t0 = time.perf_counter()
+        req, cfg = problem.request, problem.config
+        deadline = t0 + req.timeout_s
+        info: dict[str, float] = {}
+        tm: dict[str, float] = {}
+        q0 = np.asarray(req.start_rad, float)
+        target = req.apple_id if req.target_kind == "apple" else None
+        held = float((req.options or {}).get("held_apple_radius_m", 0.0))
+        chk = self.checker(target, held if req.target_kind != "apple" else 0.0)
+        if chk.in_collision(q0):
+            pairs = chk.colliding_pairs(q0) if chk.within_limits(q0) else [("joint", "limit")]
+            raise PlanFailure(PlanError.START_IN_COLLISION, f"start collides: {pairs[:4]}", problem)
+        rng = np.random.default_rng(zlib.crc32(req.request_id.encode()))
+        seeds = default_seeds(q0, rng, cfg.n_ik_random_seeds)
+        if req.target_kind == "joints":
+            q1 = np.asarray(req.joints_rad, float)
+            if chk.in_collision(q1):
+                raise PlanFailure(PlanError.GOAL_IN_COLLISION, f"goal collides: {chk.colliding_pairs(q1)[:4]}",
+                                  problem)
+            paths = [("to_goal", chk, self._free_path(chk, q0, q1, problem, info, deadline))]
+        elif req.target_kind in ("pose", "box"):
+            if req.target_kind == "box":
+                T_base_world = np.linalg.inv(np.asarray(self.scene.config.base_pose_world))
+                p = T_base_world[:3, :3] @ np.array(self.scene.config.box_drop_world_m) + T_base_world[:3, 3]
+                tgt = IkTarget(p, T_base_world[:3, :3] @ np.array([0.0, 0.0, -1.0]))
+                label = "to_box"
+            else:
+                T = np.linalg.inv(np.asarray(self.scene.config.base_pose_world)) @ frames.pose_to_matrix(req.pose_world)
+                tgt = IkTarget(T[:3, 3], T[:3, 2])
+                label = "to_pose"
+            sols = solve_many(self.ik, tgt, seeds)
+            if not sols:
+                raise PlanFailure(PlanError.NO_IK, f"no IK for tool_frame at {np.round(tgt.position_base_m, 3)}",
+                                  problem)
+            free = [q for q in sols if not chk.in_collision(q)]
+            if not free:
+                raise PlanFailure(PlanError.GOAL_IN_COLLISION, f"all {len(sols)} IK solutions collide", problem)
+            free.sort(key=lambda q: float(np.max(np.abs(q - q0) / rd.velocity_limits_rad_s())))
+            last: PlanFailure | None = None
+            paths = []
+            for q1 in free[:3]:
+                try:
+                    paths = [(label, chk, self._free_path(chk, q0, q1, problem, info, deadline))]
+                    break
+                except PlanFailure as exc:
+                    last = exc
+            if not paths:
+                assert last is not None
+                raise last
+        else:
+            paths = self._apple_paths(problem, chk, q0, seeds, info, deadline)
+        tm["plan"] = (time.perf_counter() - t0) * 1e3
+        t1 = time.perf_counter()
+        segs = [self._time(c, p, label, problem, info) for label, c, p in paths]
+        tm["timing"] = (time.perf_counter() - t1) * 1e3
+        if cfg.validate:
+            t2 = time.perf_counter()
+            for (label, c, _), seg in zip(paths, segs, strict=True):
+                v = self.validator(c.target_apple_id, c.config.attached_radius_m)
+                r = v.validate(seg)
+                info["validator_samples"] = info.get("validator_samples", 0) + r.n_samples
+                if not r.ok:
+                    raise PlanFailure(PlanError.VALIDATION_FAILED,
+                                      f"{label}: independent check hit {r.hit} at t={r.first_hit_time_s:.3f} s", problem)
+            tm["validate"] = (time.perf_counter() - t2) * 1e3
+        info["leaf_cost"] = float(sum(leaf_cost(self.scene, s.positions_rad) for s in segs))
+        tm["total"] = (time.perf_counter() - t0) * 1e3
+        return PlanResult(segs, tm, info)
+
+    def _apple_paths(self, problem: PlanProblem, chk: CollisionChecker, q0: np.ndarray, seeds: list[np.ndarray],
+                     info: dict[str, float], deadline: float) -> list[tuple[str, CollisionChecker, np.ndarray]]:
+        cfg, req = problem.config, problem.request
+        apple = self.scene.apples[req.apple_id]
+        grasp = IkTarget(apple.centre_base_m, apple.approach_base / np.linalg.norm(apple.approach_base))
+        pre = pregrasp_target(grasp, cfg.backoff_m)
+        if out_of_reach(grasp) or out_of_reach(pre):
+            raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id} is out of reach", problem)
+        sols = solve_many(self.ik, pre, seeds)
+        if not sols:
+            raise PlanFailure(PlanError.NO_IK, f"no IK for the pre-grasp of apple {apple.apple_id}", problem)
+        held_chk = self.checker(apple.apple_id, round(apple.radius_m, 4))
+        cands, n_coll = [], 0
+        for q_pre in sols:
+            if chk.in_collision(q_pre):
+                n_coll += 1
+                continue
+            line = straight_line(self.ik, q_pre, pre, grasp)
+            if line is None:
+                continue
+            if not chk.path_free(line):
+                n_coll += 1
+                info["approach_collides"] = info.get("approach_collides", 0) + 1
+                continue
+            if not held_chk.path_free(line[::-1]):
+                n_coll += 1
+                info["retreat_collides"] = info.get("retreat_collides", 0) + 1
+                continue
+            cands.append((q_pre, line))
+        if not cands:
+            if n_coll:
+                raise PlanFailure(PlanError.GOAL_IN_COLLISION,
+                                  f"apple {apple.apple_id}: every pre-grasp/approach/retreat ({n_coll}) collides "
+                                  f"({ {k: v for k, v in info.items() if 'collides' in k} })", problem)
+            raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id}: no IK along the approach line", problem)
+        vmax = rd.velocity_limits_rad_s()
+        cands.sort(key=lambda c: float(np.max(np.abs(c[0] - q0) / vmax)) + 0.01 * leaf_cost(self.scene, c[1]))
+        last: PlanFailure | None = None
+        for q_pre, line in cands[:3]:
+            try:
+                path = self._free_path(chk, q0, q_pre, problem, info, deadline)
+            except PlanFailure as exc:
+                last = exc
+                continue
+            return [("to_pregrasp", chk, path), ("approach", chk, line), ("retreat", held_chk, line[::-1].copy())]
+        assert last is not None
+        raise last

@@ -1,0 +1,122 @@
+"""Joint-space planning with OMPL 2.0 (nanobind bindings): RRT-Connect by default, others by name.
+
+Collision checks go through ``CollisionChecker``: states one by one, motions (edges) as one batched
+call each, sampled by the checker's own Lipschitz bound (OMPL's default resolution is not used; it is
+far too coarse for 2 mm wires). The returned path is always re-checked; a simplified path that fails
+the re-check is dropped for the raw one.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from ompl import base as ob
+from ompl import geometric as og
+from ompl import util as ou
+
+from pomona.common import robot_description as rd
+from pomona.services.planner.checker import CollisionChecker
+
+PLANNERS = {
+    "RRTConnect": og.RRTConnect, "RRT": og.RRT, "RRTstar": og.RRTstar, "PRM": og.PRM, "KPIECE1": og.KPIECE1,
+    "BKPIECE1": og.BKPIECE1, "LBKPIECE1": og.LBKPIECE1, "BITstar": og.BITstar, "AORRTC": og.AORRTC,
+    "InformedRRTstar": og.InformedRRTstar, "FMT": og.FMT,
+}
+
+
+class PlanningFailed(RuntimeError):
+    def __init__(self, message: str, problem: object = None, timeout: bool = False) -> None:
+        super().__init__(message)
+        self.problem = problem
+        self.timeout = timeout
+
+
+@dataclass
+class OmplResult:
+    path: np.ndarray  # (n, 6) waypoints
+    raw_path: np.ndarray
+    simplified: bool
+    simplify_rejected: bool
+    solve_ms: float
+
+
+class _EdgeValidator(ob.MotionValidator):
+    def __init__(self, si: ob.SpaceInformation, checker: CollisionChecker) -> None:
+        super().__init__(si)
+        self.checker = checker
+
+    def checkMotion(self, s1, s2, *rest):  # noqa: N802 (OMPL's name)
+        return self.checker.edge_free(_to_np(s1), _to_np(s2))
+
+
+def _to_np(state) -> np.ndarray:
+    return np.array([state[i] for i in range(6)])
+
+
+def _set(state, q: np.ndarray) -> None:
+    for i in range(6):
+        state[i] = float(q[i])
+
+
+_LOG_SET = False
+
+
+def plan_joint_path(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.ndarray, planner: str = "RRTConnect",
+                    timeout_s: float = 1.0, simplify: bool = True, seed: int = 0, problem: object = None
+                    ) -> OmplResult:
+    global _LOG_SET
+    if not _LOG_SET:
+        ou.setLogLevel(ou.LOG_ERROR)
+        _LOG_SET = True
+    if planner not in PLANNERS:
+        raise ValueError(f"unknown planner {planner!r}; expected one of {sorted(PLANNERS)}")
+    ou.RNG.setSeed(seed + 1)
+    space = ob.RealVectorStateSpace(6)
+    bounds = ob.RealVectorBounds(6)
+    for i in range(6):
+        bounds.setLow(i, float(rd.lower_limits_rad()[i]))
+        bounds.setHigh(i, float(rd.upper_limits_rad()[i]))
+    space.setBounds(bounds)
+    ss = og.SimpleSetup(space)
+    si = ss.getSpaceInformation()
+    ss.setStateValidityChecker(lambda s: not checker.in_collision(_to_np(s)))
+    mv = _EdgeValidator(si, checker)
+    si.setMotionValidator(mv)
+    start, goal = space.allocState(), space.allocState()
+    _set(start, q_start)
+    _set(goal, q_goal)
+    ss.setStartAndGoalStates(start, goal)
+    ss.setPlanner(PLANNERS[planner](si))
+    t0 = time.perf_counter()
+    status = ss.solve(timeout_s)
+    solve_ms = (time.perf_counter() - t0) * 1e3
+    if not ss.haveExactSolutionPath():
+        raise PlanningFailed(f"{planner} found no path in {timeout_s:.3f} s ({status})", problem, timeout=True)
+    p = ss.getSolutionPath()
+    raw = np.array([_to_np(p.getState(k)) for k in range(p.getStateCount())])
+    if not checker.path_free(raw):
+        raise PlanningFailed(f"{planner} returned a path that fails the re-check", problem)
+    if not simplify:
+        return OmplResult(raw, raw, False, False, solve_ms)
+    ss.simplifySolution(min(0.05, timeout_s))
+    p = ss.getSolutionPath()
+    simp = np.array([_to_np(p.getState(k)) for k in range(p.getStateCount())])
+    simp = shortcut(checker, simp)
+    if checker.path_free(simp):
+        return OmplResult(simp, raw, True, False, solve_ms)
+    return OmplResult(raw, raw, False, True, solve_ms)
+
+
+def shortcut(checker: CollisionChecker, path: np.ndarray) -> np.ndarray:
+    """Greedy: from each kept waypoint jump to the farthest later waypoint with a free edge."""
+    out = [path[0]]
+    i = 0
+    while i < len(path) - 1:
+        j = len(path) - 1
+        while j > i + 1 and not checker.edge_free(path[i], path[j]):
+            j -= 1
+        out.append(path[j])
+        i = j
+    return np.array(out)

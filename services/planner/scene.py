@@ -1,0 +1,220 @@
+"""The planning scene, built from labeled point clouds and the apple list.
+
+Everything is expressed in ``base_link`` (the planner's frame; the pinocchio model's root). Hard points
+(branches, trunks, poles, wires) become a voxel occupancy set at ``resolution_m`` (1 cm default), cropped
+to ``max_range_m`` from the base and below the base; it is rebuilt from scratch on every scene update,
+like MoveIt's octomap updater in the thesis. Leaves become a coarser soft voxel grid that is only a cost.
+Apples become spheres with a petiole cylinder on top; the target apple is left out per request.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pomona.common import frames
+from pomona.common.messages import AppleList, LabeledPointCloud, PixelClass, PlanningSceneSummary
+
+HARD_CLASSES = (PixelClass.BRANCH, PixelClass.METAL_WIRE)
+SOFT_CLASSES = (PixelClass.LEAVES,)
+
+
+class SceneError(ValueError):
+    """A scene input that cannot be used; carries the offending input."""
+
+    def __init__(self, message: str, problem: object = None) -> None:
+        super().__init__(message)
+        self.problem = problem
+
+
+@dataclass(frozen=True)
+class StaticBox:
+    """A known, fixed part of the robot cell (platform, ground, collection box), axis-aligned in world."""
+
+    name: str
+    centre_world_m: tuple[float, float, float]
+    half_extents_m: tuple[float, float, float]
+
+
+def base_pose(base_xyz_world_m: tuple[float, float, float], base_yaw_rad: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = frames.rot_z(base_yaw_rad)
+    T[:3, 3] = base_xyz_world_m
+    return T
+
+
+def cell_boxes(base_z_m: float = 0.55, platform_centre_xy_m: tuple[float, float] = (0.0, -0.15),
+               platform_half_m: tuple[float, float] = (0.30, 0.40),
+               box_centre_m: tuple[float, float, float] = (-0.30, -0.25, 0.55),
+               box_inner_half_m: tuple[float, float] = (0.14, 0.11), wall_height_m: float = 0.12,
+               wall_thickness_m: float = 0.01) -> tuple[StaticBox, ...]:
+    """Platform (ground to just below the base), the ground, and the open collection box."""
+    bx, by, bz = box_centre_m
+    ix, iy = box_inner_half_m
+    h, t = wall_height_m, wall_thickness_m
+    hz = (base_z_m - 0.003) / 2
+    return (
+        StaticBox("platform", (*platform_centre_xy_m, hz), (*platform_half_m, hz)),
+        StaticBox("ground", (0.0, 0.0, -0.25), (3.0, 3.0, 0.25)),
+        StaticBox("box_floor", (bx, by, bz - t / 2), (ix + t, iy + t, t / 2)),
+        StaticBox("box_wall_xp", (bx + ix + t / 2, by, bz + h / 2), (t / 2, iy + t, h / 2)),
+        StaticBox("box_wall_xn", (bx - ix - t / 2, by, bz + h / 2), (t / 2, iy + t, h / 2)),
+        StaticBox("box_wall_yp", (bx, by + iy + t / 2, bz + h / 2), (ix + t, t / 2, h / 2)),
+        StaticBox("box_wall_yn", (bx, by - iy - t / 2, bz + h / 2), (ix + t, t / 2, h / 2)),
+    )
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    resolution_m: float = 0.01
+    soft_resolution_m: float = 0.02
+    max_range_m: float = 1.1  # points farther than this from the base origin are dropped
+    crop_below_base_m: float = 0.53  # points with z_base < -crop are dropped (ground and grass)
+    # T_world_base; default: the twin's default station, base at (0, 0, 0.55) yawed +90 deg
+    base_pose_world: np.ndarray = field(default_factory=lambda: base_pose((0.0, 0.0, 0.55), np.pi / 2))
+    static_boxes: tuple[StaticBox, ...] = field(default_factory=cell_boxes)
+    box_drop_world_m: tuple[float, float, float] = (-0.30, -0.25, 0.80)  # tool_frame above the box, z down
+    petiole_length_m: float = 0.035
+    petiole_radius_m: float = 0.004
+    target_clear_margin_m: float = 0.01  # hard voxels this close to the target apple's surface are dropped
+
+    def __post_init__(self) -> None:
+        if not 0.001 <= self.resolution_m <= 0.1:
+            raise ValueError(f"resolution_m must be in [0.001, 0.1], got {self.resolution_m}")
+        if not self.max_range_m > 0:
+            raise ValueError("max_range_m must be positive")
+        if np.asarray(self.base_pose_world).shape != (4, 4):
+            raise ValueError("base_pose_world must be a 4x4 homogeneous matrix")
+
+
+@dataclass(frozen=True)
+class AppleObstacle:
+    apple_id: int
+    centre_base_m: np.ndarray
+    radius_m: float
+    petiole_p0_base_m: np.ndarray  # top of the apple
+    petiole_p1_base_m: np.ndarray  # where the petiole meets the branch
+    approach_base: np.ndarray  # unit grasp approach axis (z of the detection's orientation), base_link
+
+
+@dataclass(frozen=True)
+class PlanningScene:
+    config: SceneConfig
+    cloud_seq: int
+    stamp_ns: int
+    hard_voxels_base_m: np.ndarray  # (N, 3) occupied voxel centres
+    hard_points_base_m: np.ndarray  # (P, 3) the raw (cropped) hard points, for the independent validator
+    soft_origin_base_m: np.ndarray  # (3,) corner of the soft grid
+    soft_grid: np.ndarray  # bool (nx, ny, nz) leaf occupancy at soft_resolution_m
+    apples: dict[int, AppleObstacle]
+    build_ms: float
+
+    @property
+    def n_hard_voxels(self) -> int:
+        return int(self.hard_voxels_base_m.shape[0])
+
+    @property
+    def n_soft_voxels(self) -> int:
+        return int(self.soft_grid.sum())
+
+    def hard_voxels_excluding(self, apple_id: int | None) -> np.ndarray:
+        """Hard voxels, minus those within the target apple (perception noise on its surface)."""
+        if apple_id is None or apple_id not in self.apples:
+            return self.hard_voxels_base_m
+        a = self.apples[apple_id]
+        keep = np.linalg.norm(self.hard_voxels_base_m - a.centre_base_m, axis=1) > (
+            a.radius_m + self.config.target_clear_margin_m)
+        return self.hard_voxels_base_m[keep]
+
+    def hard_points_excluding(self, apple_id: int | None) -> np.ndarray:
+        if apple_id is None or apple_id not in self.apples:
+            return self.hard_points_base_m
+        a = self.apples[apple_id]
+        keep = np.linalg.norm(self.hard_points_base_m - a.centre_base_m, axis=1) > (
+            a.radius_m + self.config.target_clear_margin_m)
+        return self.hard_points_base_m[keep]
+
+    def soft_occupied(self, points_base_m: np.ndarray) -> np.ndarray:
+        """Leaf occupancy (bool) at ``points_base_m`` (..., 3)."""
+        idx = np.floor((points_base_m - self.soft_origin_base_m) / self.config.soft_resolution_m).astype(np.int64)
+        shape = np.array(self.soft_grid.shape)
+        inside = np.all((idx >= 0) & (idx < shape), axis=-1)
+        out = np.zeros(points_base_m.shape[:-1], dtype=bool)
+        ii = idx[inside]
+        out[inside] = self.soft_grid[ii[:, 0], ii[:, 1], ii[:, 2]]
+        return out
+
+    def summary(self) -> PlanningSceneSummary:
+        return PlanningSceneSummary(stamp_ns=self.stamp_ns, cloud_seq=self.cloud_seq,
+                                    resolution_m=self.config.resolution_m, n_hard_voxels=self.n_hard_voxels,
+                                    n_soft_voxels=self.n_soft_voxels, n_apples=len(self.apples),
+                                    build_ms=self.build_ms)
+
+
+def world_to_base(config: SceneConfig, xyz_world_m: np.ndarray) -> np.ndarray:
+    T = np.linalg.inv(np.asarray(config.base_pose_world, dtype=np.float64))
+    return xyz_world_m @ T[:3, :3].T + T[:3, 3]
+
+
+def voxelize(points_m: np.ndarray, resolution_m: float) -> np.ndarray:
+    """Centres of the voxels (grid aligned at the origin) that contain at least one point."""
+    if points_m.shape[0] == 0:
+        return np.zeros((0, 3))
+    keys = np.unique(np.floor(points_m / resolution_m).astype(np.int64), axis=0)
+    return (keys + 0.5) * resolution_m
+
+
+def _crop(config: SceneConfig, pts_base: np.ndarray) -> np.ndarray:
+    keep = (np.linalg.norm(pts_base, axis=1) <= config.max_range_m) & (pts_base[:, 2] >= -config.crop_below_base_m)
+    return pts_base[keep]
+
+
+def build_scene(config: SceneConfig, clouds: list[LabeledPointCloud], apples: AppleList | None) -> PlanningScene:
+    """Build a fresh scene (nothing carries over from a previous one)."""
+    t0 = time.perf_counter()
+    hard, soft = [], []
+    seq, stamp = -1, 0
+    for c in clouds:
+        if c.frame_id != "world":
+            raise SceneError(f"clouds must be in frame 'world', got {c.frame_id!r}", c)
+        seq, stamp = max(seq, c.seq), max(stamp, c.stamp_ns)
+        xyz = world_to_base(config, c.xyz_m.astype(np.float64))
+        cls = c.class_id
+        hard.append(xyz[np.isin(cls, [int(k) for k in HARD_CLASSES])])
+        soft.append(xyz[np.isin(cls, [int(k) for k in SOFT_CLASSES])])
+    hard_pts = _crop(config, np.concatenate(hard) if hard else np.zeros((0, 3)))
+    soft_pts = _crop(config, np.concatenate(soft) if soft else np.zeros((0, 3)))
+    hard_vox = voxelize(hard_pts, config.resolution_m)
+
+    r = config.max_range_m
+    origin = np.array([-r, -r, -config.crop_below_base_m - config.soft_resolution_m])
+    n = np.ceil((np.array([r, r, r]) - origin) / config.soft_resolution_m).astype(int) + 1
+    grid = np.zeros(tuple(n), dtype=bool)
+    if soft_pts.shape[0]:
+        idx = np.floor((soft_pts - origin) / config.soft_resolution_m).astype(np.int64)
+        idx = np.clip(idx, 0, n - 1)
+        grid[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+
+    apple_obs: dict[int, AppleObstacle] = {}
+    if apples is not None:
+        R = np.linalg.inv(np.asarray(config.base_pose_world))[:3, :3]
+        up_base = R @ np.array([0.0, 0.0, 1.0])
+        for a in apples.apples:
+            if not a.radius_m > 0:
+                raise SceneError(f"apple {a.apple_id} has radius {a.radius_m}, expected > 0", a)
+            c = world_to_base(config, a.centre_world_m[None, :])[0]
+            p0 = c + up_base * a.radius_m * 0.8
+            approach = R @ frames.quat_xyzw_to_matrix(a.orientation_world_xyzw)[:, 2]
+            apple_obs[a.apple_id] = AppleObstacle(a.apple_id, c, float(a.radius_m), p0,
+                                                  p0 + up_base * config.petiole_length_m, approach)
+        seq = max(seq, apples.seq)
+        stamp = max(stamp, apples.stamp_ns)
+    return PlanningScene(config=config, cloud_seq=seq, stamp_ns=stamp, hard_voxels_base_m=hard_vox,
+                         hard_points_base_m=hard_pts, soft_origin_base_m=origin, soft_grid=grid,
+                         apples=apple_obs, build_ms=(time.perf_counter() - t0) * 1e3)
+
+
+def empty_scene(config: SceneConfig | None = None) -> PlanningScene:
+    return build_scene(config or SceneConfig(), [], None)

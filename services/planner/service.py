@@ -1,0 +1,165 @@
+"""``pomona planner``: the motion-planner service.
+
+* subscribes to ``ks.perception_clouds`` (one LabeledPointCloud per class) and ``ks.perception_apples``
+  (AppleList); a worker thread rebuilds the planning scene from scratch after each update and publishes
+  a PlanningSceneSummary on ``ks.planner_scene``;
+* answers ``ks.planner_plan`` (PlanRequest -> PlanReply): segments [to_pregrasp, approach, retreat] for
+  an apple, [to_box] for the box, [to_pose] / [to_goal] for a pose or joints; errors no_ik,
+  start_in_collision, goal_in_collision, timeout, no_path, invalid_request, validation_failed;
+  an undecodable request gets an ErrorReply (bad_request);
+* publishes every returned segment on ``ks.planner_trajectory``;
+* declares ``ks.health("planner")``; SIGTERM/SIGINT undeclares everything and closes the session.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+
+from pomona.common.keys import KeySpace
+from pomona.common.messages import (
+    AppleList,
+    JointTrajectory,
+    LabeledPointCloud,
+    PlanError,
+    PlanningSceneSummary,
+    PlanReply,
+    PlanRequest,
+)
+from pomona.common.transport import TransportConfig, TypedPublisher, open_session, serve, subscribe
+from pomona.services.planner.core import PlanFailure, Planner, PlannerConfig, build_problem
+from pomona.services.planner.scene import SceneConfig, SceneError, base_pose, build_scene, cell_boxes
+
+log = logging.getLogger("pomona.planner")
+
+
+class PlannerService:
+    def __init__(self, session, ks: KeySpace, scene_config: SceneConfig, planner_config: PlannerConfig) -> None:
+        self.session, self.ks = session, ks
+        self.scene_config, self.planner_config = scene_config, planner_config
+        self._lock = threading.Lock()
+        self._clouds: dict[int, LabeledPointCloud] = {}
+        self._apples: AppleList | None = None
+        self._dirty = threading.Event()
+        self._stop = threading.Event()
+        self.planner = Planner(build_scene(scene_config, [], None), planner_config)
+        self._plan_lock = threading.Lock()
+        self._scene_pub = TypedPublisher(session, ks.planner_scene, PlanningSceneSummary)
+        self._traj_pub = TypedPublisher(session, ks.planner_trajectory, JointTrajectory)
+        self._subs = [subscribe(session, ks.perception_clouds, LabeledPointCloud, self._on_cloud),
+                      subscribe(session, ks.perception_apples, AppleList, self._on_apples)]
+        self._queryable = serve(session, ks.planner_plan, PlanRequest, self.handle)
+        self._token = session.liveliness().declare_token(ks.health("planner"))
+        self._worker = threading.Thread(target=self._rebuild_loop, name="planner-scene", daemon=True)
+        self._worker.start()
+
+    def _on_cloud(self, cloud: LabeledPointCloud) -> None:
+        with self._lock:
+            cls = int(cloud.class_id[0]) if cloud.class_id.size else -1
+            self._clouds[cls] = cloud
+        self._dirty.set()
+
+    def _on_apples(self, apples: AppleList) -> None:
+        with self._lock:
+            self._apples = apples
+        self._dirty.set()
+
+    def _rebuild_loop(self) -> None:
+        while not self._stop.is_set():
+            if not self._dirty.wait(0.2):
+                continue
+            time.sleep(0.02)  # let the rest of one perception update arrive
+            self._dirty.clear()
+            with self._lock:
+                newest = max((c.seq for c in self._clouds.values()), default=-1)
+                clouds = [c for c in self._clouds.values() if c.seq == newest]
+                apples = self._apples
+            try:
+                scene = build_scene(self.scene_config, clouds, apples)
+            except SceneError as exc:
+                log.warning("scene update rejected: %s", exc)
+                continue
+            with self._plan_lock:
+                self.planner = Planner(scene, self.planner_config)
+            self._scene_pub.put(scene.summary())
+            log.info("scene seq %d: %d hard voxels, %d leaf voxels, %d apples, %.1f ms", scene.cloud_seq,
+                     scene.n_hard_voxels, scene.n_soft_voxels, len(scene.apples), scene.build_ms)
+
+    def handle(self, req: PlanRequest) -> PlanReply:
+        t0 = time.perf_counter()
+        with self._plan_lock:
+            planner = self.planner
+            try:
+                problem = build_problem(req, planner.scene, self.planner_config)
+                res = planner.solve(problem)
+            except PlanFailure as exc:
+                log.info("plan %s failed: %s", req.request_id, exc)
+                return PlanReply(req.request_id, False, exc.error, exc.message,
+                                 planning_time_ms=(time.perf_counter() - t0) * 1e3)
+            except ValueError as exc:  # e.g. a malformed pose quaternion
+                return PlanReply(req.request_id, False, PlanError.INVALID_REQUEST, str(exc),
+                                 planning_time_ms=(time.perf_counter() - t0) * 1e3)
+        for seg in res.segments:
+            self._traj_pub.put(seg)
+        return PlanReply(req.request_id, True, PlanError.NONE, "", res.segments,
+                         (time.perf_counter() - t0) * 1e3, res.timings_ms)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._worker.join(timeout=2.0)
+        for s in self._subs:
+            s.undeclare()
+        for obj in (self._queryable, self._token, self._scene_pub, self._traj_pub):
+            obj.undeclare()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pomona planner", description=__doc__.split("\n\n")[0])
+    p.add_argument("--robot-id", default=os.environ.get("POMONA_ROBOT_ID", "default"))
+    p.add_argument("--config", help="zenoh JSON5 config file (else POMONA_ZENOH_* environment variables)")
+    p.add_argument("--base-xyz", type=float, nargs=3, default=(0.0, 0.0, 0.60), metavar=("X", "Y", "Z"),
+                   help="base_link position in world (m); default: the twin's generated station")
+    p.add_argument("--base-yaw", type=float, default=float(np.pi / 2), help="base_link yaw about world z (rad)")
+    p.add_argument("--box-xyz", type=float, nargs=3, default=(0.0, -0.36, 0.61), metavar=("X", "Y", "Z"),
+                   help="centre of the collection box's floor in world (m); default: the generated station")
+    p.add_argument("--resolution", type=float, default=0.01, help="hard voxel size (m)")
+    p.add_argument("--max-range", type=float, default=1.1, help="drop points farther than this from the base (m)")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s planner %(levelname)s %(message)s")
+    ks = KeySpace(args.robot_id)
+    cfg = TransportConfig.from_env(base=TransportConfig(config_file=args.config) if args.config else None)
+    bz = args.base_xyz[2]
+    scene_config = SceneConfig(resolution_m=args.resolution, max_range_m=args.max_range,
+                               base_pose_world=base_pose(tuple(args.base_xyz), args.base_yaw),
+                               crop_below_base_m=bz - 0.02,
+                               static_boxes=cell_boxes(bz, box_centre_m=tuple(args.box_xyz)),
+                               box_drop_world_m=(args.box_xyz[0], args.box_xyz[1], args.box_xyz[2] + 0.25))
+    session = open_session(cfg)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    service = PlannerService(session, ks, scene_config, PlannerConfig())
+    log.info("answering %s", ks.planner_plan)
+    try:
+        while not stop.is_set():
+            stop.wait(0.2)
+    finally:
+        service.close()
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

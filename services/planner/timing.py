@@ -1,0 +1,130 @@
+"""Time parameterisation under the Gen3 Lite joint velocity and acceleration limits, scaled.
+
+* ``time_linear``: rest-to-rest along each straight joint-space edge, time-optimal per edge (a
+  synchronised trapezoid in the path parameter). Stays exactly on the checked polyline.
+* ``time_toppra``: TOPP-RA on a cubic spline through the waypoints (time-optimal along that curve).
+  The spline leaves the polyline between waypoints, so its samples must be re-checked (the caller does).
+* ``lower_bound_s``: the time any trajectory between two rest states needs: each joint's own
+  time-optimal bang-(coast)-bang move, the slowest joint decides.
+
+The speed scale multiplies both the velocity and the acceleration limits (MoveIt's velocity and
+acceleration scaling factors, both 0.8 in the thesis).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pomona.common import robot_description as rd
+from pomona.common.messages import ARM_JOINT_NAMES, JointTrajectory
+
+
+def limits(speed_scale: float) -> tuple[np.ndarray, np.ndarray]:
+    if not 0.0 < speed_scale <= 1.0:
+        raise ValueError(f"speed_scale must be in (0, 1], got {speed_scale}")
+    return rd.velocity_limits_rad_s() * speed_scale, rd.acceleration_limits_rad_s2() * speed_scale
+
+
+def _rest_to_rest_time(d: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+    d = np.abs(d)
+    tri = d < v * v / a
+    return np.where(tri, 2.0 * np.sqrt(d / a), d / v + v / a)
+
+
+def lower_bound_s(q0: np.ndarray, q1: np.ndarray, speed_scale: float) -> float:
+    v, a = limits(speed_scale)
+    return float(np.max(_rest_to_rest_time(q1 - q0, v, a)))
+
+
+def _edge_profile(dq: np.ndarray, v: np.ndarray, a: np.ndarray) -> tuple[float, float, float]:
+    """Path-parameter limits (sdot_max, sddot_max) and duration of a synchronised trapezoid."""
+    ad = np.abs(dq)
+    nz = ad > 1e-12
+    if not np.any(nz):
+        return 1.0, 1.0, 0.0
+    sv = float(np.min(v[nz] / ad[nz]))
+    sa = float(np.min(a[nz] / ad[nz]))
+    if sv * sv / sa >= 1.0:  # triangle
+        return sv, sa, 2.0 * np.sqrt(1.0 / sa)
+    return sv, sa, 1.0 / sv + sv / sa
+
+
+def time_linear(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 0.02) -> JointTrajectory:
+    """Rest at every waypoint; each edge a time-optimal synchronised trapezoid, sampled every ``dt_s``."""
+    v, a = limits(speed_scale)
+    ts, qs, vs, acs = [0.0], [path[0]], [np.zeros(6)], [np.zeros(6)]
+    t_off = 0.0
+    for i in range(len(path) - 1):
+        dq = path[i + 1] - path[i]
+        sv, sa, T = _edge_profile(dq, v, a)
+        if T == 0.0:
+            continue
+        ta_ = min(sv / sa, T / 2.0)
+        peak = sa * ta_
+        n = max(2, int(np.ceil(T / dt_s)))
+        for t in np.linspace(0, T, n + 1)[1:]:
+            if t < ta_:
+                s, sd, sdd = 0.5 * sa * t * t, sa * t, sa
+            elif t > T - ta_:
+                r = T - t
+                s, sd, sdd = 1.0 - 0.5 * sa * r * r, sa * r, -sa
+            else:
+                s, sd, sdd = 0.5 * sa * ta_ * ta_ + peak * (t - ta_), peak, 0.0
+            ts.append(t_off + t)
+            qs.append(path[i] + s * dq)
+            vs.append(sd * dq)
+            acs.append(sdd * dq)
+        qs[-1] = path[i + 1].copy()
+        vs[-1] = np.zeros(6)
+        t_off += T
+    if len(ts) < 2:  # start == goal
+        ts.append(dt_s)
+        qs.append(path[-1])
+        vs.append(np.zeros(6))
+        acs.append(np.zeros(6))
+    return JointTrajectory(label, list(ARM_JOINT_NAMES), np.array(ts), np.array(qs), np.array(vs), np.array(acs))
+
+
+def time_toppra(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 0.02,
+                gridpoints: int = 80) -> JointTrajectory | None:
+    """TOPP-RA along a cubic spline through ``path`` (chord-length parameter); None if it fails."""
+    import toppra as ta
+    import toppra.algorithm as algo
+    import toppra.constraint as constraint
+
+    ta.setup_logging("ERROR")
+    v, a = limits(speed_scale)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    keep = np.concatenate([[True], np.diff(s) > 1e-9])
+    path, s = path[keep], s[keep]
+    if len(path) < 2:
+        return None
+    spline = ta.SplineInterpolator(s, path, bc_type="clamped")
+    inst = algo.TOPPRA([constraint.JointVelocityConstraint(np.c_[-v, v]),
+                        constraint.JointAccelerationConstraint(np.c_[-a, a])],
+                       spline, gridpoints=np.linspace(0, s[-1], gridpoints), parametrizer="ParametrizeConstAccel")
+    jt = inst.compute_trajectory(0.0, 0.0)
+    if jt is None:
+        return None
+    T = float(jt.duration)
+    n = max(2, int(np.ceil(T / dt_s)))
+    t = np.linspace(0.0, T, n + 1)
+    q = jt(t)
+    q[0], q[-1] = path[0], path[-1]
+    qd = jt(t, 1)
+    qd[0] = qd[-1] = 0.0
+    return JointTrajectory(label, list(ARM_JOINT_NAMES), t, q, qd, jt(t, 2))
+
+
+def check_limits(traj: JointTrajectory, speed_scale: float, tol: float = 1e-6) -> list[str]:
+    """Numerical check (finite differences of the positions) against the scaled limits."""
+    v, a = limits(speed_scale)
+    problems = []
+    dt = np.diff(traj.times_s)
+    vel = np.diff(traj.positions_rad, axis=0) / dt[:, None]
+    if np.any(np.abs(vel) > v * (1 + 1e-3) + tol):
+        problems.append(f"velocity {np.max(np.abs(vel) / v):.3f} x limit")
+    acc = np.diff(vel, axis=0) / ((dt[1:] + dt[:-1]) / 2.0)[:, None]
+    if np.any(np.abs(acc) > a * 1.05 + tol):
+        problems.append(f"acceleration {np.max(np.abs(acc) / a):.3f} x limit")
+    return problems

@@ -1,0 +1,111 @@
+"""Ground truth "is this apple reachable?" (the rule of docs/SCENES.md).
+
+An apple is reachable when, for at least one approach direction ``d`` of
+:func:`approach_directions` (the direction from the start pose's ``tool_frame`` to the apple
+centre, and that direction tilted by +-20 degrees in elevation and azimuth):
+
+1. IK (``common/ik.py``, mode ``approach``: tool_frame at the apple centre, its z along ``d``,
+   roll free) converges within the joint limits, and so does IK for the pre-grasp, backed off
+   ``PREGRASP_M`` along ``-d`` (seeded from the grasp solution);
+2. with the gripper open, the arm at the grasp, at the pre-grasp and at ``N_APPROACH_SAMPLES``
+   configurations interpolated (in joint space) between them touches no hard obstacle in the
+   twin (branch, trunk, pole, wire, ground, platform, box, or itself). Leaves, petioles and
+   other apples are soft and do not count; the target apple itself is ignored.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pomona.common import frames
+from pomona.common import robot_description as rd
+from pomona.common.ik import IkProblem, IkSolver
+from pomona.common.robot import Gen3Lite
+
+from .world import World
+
+PREGRASP_M = 0.10
+N_APPROACH_SAMPLES = 4
+TILT_RAD = math.radians(20.0)
+
+
+@dataclass(frozen=True)
+class Reach:
+    apple_id: int
+    reachable: bool
+    reason: str  # "" | no_ik | collision
+    q_grasp_rad: np.ndarray | None = None
+    approach_world: np.ndarray | None = None
+
+
+def approach_directions(tool_start_world: np.ndarray, apple_world: np.ndarray) -> list[np.ndarray]:
+    d0 = apple_world - tool_start_world
+    d0 = d0 / np.linalg.norm(d0)
+    horiz = np.cross(d0, [0.0, 0.0, 1.0])
+    if np.linalg.norm(horiz) < 1e-6:
+        horiz = np.array([1.0, 0.0, 0.0])
+    horiz /= np.linalg.norm(horiz)
+    up = np.cross(horiz, d0)
+    out = [d0]
+    for axis in (horiz, up):
+        for s in (1.0, -1.0):
+            out.append(frames.axis_angle_to_matrix(axis, s * TILT_RAD) @ d0)
+    return out
+
+
+class ReachabilityChecker:
+    def __init__(self, world: World, solver: IkSolver | None = None) -> None:
+        self.world = world
+        self.solver = solver or IkSolver(Gen3Lite())
+        self.T_world_base = world.T_world_base()
+        self.T_base_world = frames.invert(self.T_world_base)
+        self.q_start = np.asarray(world.scene.station.start_joints_rad, float)
+        robot = self.solver.robot
+        self.tool_start_world = (self.T_world_base @ robot.fk(self.q_start))[:3, 3]
+        self.hard = world.built.geoms.hard
+
+    def _ik(self, pos_world: np.ndarray, d_world: np.ndarray, seeds: list[np.ndarray]):
+        p_b = frames.transform_points(self.T_base_world, pos_world[None])[0]
+        d_b = self.T_base_world[:3, :3] @ d_world
+        prob = IkProblem.from_position_and_axis(p_b, d_b, position_tol_m=5e-4, rotation_tol_rad=5e-3,
+                                                max_iterations=60, max_seeds=6)
+        return self.solver.solve(prob, seeds, rng=0)
+
+    def _collision_free(self, q: np.ndarray, apple_id: int) -> bool:
+        w = self.world
+        w.set_arm(q)
+        for c in w.contacts():
+            if w.built.geoms.apple_id[c.other_geom] == apple_id:
+                continue
+            if self.hard[c.other_geom]:
+                return False
+        return True
+
+    def check(self, apple_id: int) -> Reach:
+        w = self.world
+        c = w.apple_centre(apple_id)
+        saved_q, saved_width = w.q_rad, w.gripper_width_m
+        w.set_gripper_width(rd.GRIPPER_OPEN_WIDTH_M)
+        reason = "no_ik"
+        try:
+            for d in approach_directions(self.tool_start_world, c):
+                g = self._ik(c, d, [self.q_start, np.asarray(rd.NAMED_POSES["home"])])
+                if not g.success:
+                    continue
+                pre = self._ik(c - PREGRASP_M * d, d, [g.q])
+                if not pre.success:
+                    continue
+                reason = "collision"
+                samples = [pre.q + (g.q - pre.q) * t for t in np.linspace(0.0, 1.0, N_APPROACH_SAMPLES + 2)]
+                if all(self._collision_free(q, apple_id) for q in samples):
+                    return Reach(apple_id, True, "", g.q, d)
+            return Reach(apple_id, False, reason)
+        finally:
+            w.set_gripper_width(saved_width)
+            w.set_arm(saved_q)
+
+    def check_all(self) -> dict[int, Reach]:
+        return {a.apple_id: self.check(a.apple_id) for a in self.world.scene.apples}

@@ -1,0 +1,126 @@
+"""Metrics against hand-computed cases, and ``pomona evaluate`` writing metrics.json."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pomona.common.messages import PixelClass
+from pomona.services.perception.datasets import write_index, write_sample
+from pomona.services.perception.evaluate import main as evaluate_main
+from pomona.services.perception.metrics import (
+    SegmentationEvaluator,
+    average_precision,
+    components,
+    iou_matrix,
+    match_image,
+    touching_instances,
+)
+from pomona.services.perception.model import ModelConfig, build_model
+from pomona.services.perception.toy_scenes import toy_sample
+from pomona.services.perception.train import TrainConfig, save_checkpoint
+
+
+def test_average_precision_hand_computed():
+    # TP, FP, TP against 2 GT: precision envelope 1.0 up to recall 0.5, then 2/3 up to recall 1
+    # 101-point sampling: 51 points at 1.0 (r = 0..0.5) and 50 at 2/3 -> (51 + 50 * 2/3) / 101
+    ap = average_precision(np.array([True, False, True]), np.array([0.9, 0.8, 0.7]), 2)
+    assert ap == pytest.approx((51 + 50 * 2 / 3) / 101)
+    assert average_precision(np.array([True, True]), np.array([0.5, 0.4]), 2) == pytest.approx(1.0)
+    # the FP ranked first: precision 1/2 at recall 1/2, 2/3 at recall 1 -> envelope 2/3 everywhere
+    assert average_precision(np.array([False, True, True]), np.array([0.9, 0.8, 0.7]), 2) == pytest.approx(2 / 3)
+    assert average_precision(np.zeros(0, bool), np.zeros(0), 3) == 0.0
+    assert np.isnan(average_precision(np.zeros(0, bool), np.zeros(0), 0))
+    # only one of two GT found: recall never passes 0.5 -> 51 of 101 points
+    assert average_precision(np.array([True]), np.array([0.9]), 2) == pytest.approx(51 / 101)
+
+
+def test_iou_matrix_and_matching_hand_made():
+    gt = np.full((4, 6), -1, np.int32)
+    gt[:, 0:3] = 0  # 12 px
+    gt[:, 3:6] = 1  # 12 px
+    pred = np.full((4, 6), -1, np.int32)
+    pred[:, 0:2] = 0  # 8 px inside gt 0: IoU 8/12
+    pred[:, 2:6] = 1  # 16 px: 4 in gt 0, 12 in gt 1: IoU 12/16 with gt 1, 4/24 with gt 0
+    iou = iou_matrix(pred, 2, gt, 2)
+    np.testing.assert_allclose(iou, [[8 / 12, 0.0], [4 / 24, 12 / 16]])
+    tp, ign = match_image(iou, np.array([0.9, 0.8]), 0.5)
+    assert tp.tolist() == [True, True] and not ign.any()
+    tp, _ = match_image(iou, np.array([0.9, 0.8]), 0.7)
+    assert tp.tolist() == [False, True]
+    # ignored GT absorbs a prediction without it counting as FP
+    tp, ign = match_image(iou, np.array([0.9, 0.8]), 0.5, gt_ignore=np.array([True, False]))
+    assert tp.tolist() == [False, True] and ign.tolist() == [True, False]
+
+
+def test_components_and_touching():
+    m = np.zeros((10, 10), bool)
+    m[0:3, 0:3] = True
+    m[6:9, 6:9] = True
+    m[0, 9] = True  # 1 px: below min area
+    lab, n = components(m, min_area_px=4)
+    assert n == 2 and (lab[0, 9] == -1)
+    inst = np.full((10, 10), -1, np.int32)
+    inst[0:3, 0:3] = 0
+    inst[0:3, 3:6] = 1  # touches 0
+    inst[3, 6] = 2  # touches 1 diagonally
+    inst[8:10, 8:10] = 3
+    assert touching_instances(inst).tolist() == [True, True, True, False]
+
+
+def test_evaluator_perfect_and_merged_apples():
+    s = toy_sample(3)
+    ev = SegmentationEvaluator()
+    scores = {int(i): 0.9 for i in np.unique(s.instance_map) if i >= 0}
+    conf = np.full(s.class_map.shape, 0.9, np.float32)
+    ev.add(s.class_map, conf, s.instance_map, scores, s.class_map, s.instance_map)
+    r = ev.result()
+    assert r["n_images"] == 1
+    for c in ("apple", "branch", "metal_wire", "background"):
+        assert r["per_class"][c]["iou"] == pytest.approx(1.0)
+        assert r["per_class"][c]["mask_ap50_95"] == pytest.approx(1.0)
+    assert r["apple_instance_ap50"] == pytest.approx(1.0)
+    assert r["n_gt_touching_apples"] >= 2 and r["apple_touching_ap50"] == pytest.approx(1.0)
+    # merge the touching pair into one predicted instance: both touching apples are missed at IoU 0.5
+    merged = s.instance_map.copy()
+    touch = touching_instances(s.instance_map)
+    ids = np.flatnonzero(touch)
+    merged[np.isin(merged, ids)] = ids[0]
+    ev2 = SegmentationEvaluator()
+    ev2.add(s.class_map, conf, merged, scores, s.class_map, s.instance_map)
+    r2 = ev2.result()
+    assert r2["per_class"]["apple"]["iou"] == pytest.approx(1.0)  # semantics unchanged
+    assert r2["apple_touching_ap50"] < 0.6 and r2["apple_instance_ap50"] < 1.0
+
+
+@pytest.fixture()
+def tiny_dataset_and_weights(tmp_path):
+    for i in range(3):
+        write_sample(tmp_path / "data", toy_sample(i, 96, 128))
+    write_index(tmp_path / "data", "toy", [{"name": f"toy{i:05d}"} for i in range(3)])
+    torch.manual_seed(0)
+    w = tmp_path / "w.pt"
+    save_checkpoint(w, build_model(ModelConfig()), TrainConfig(), {})
+    return tmp_path / "data", w
+
+
+def test_evaluate_writes_metrics_json(tiny_dataset_and_weights, tmp_path, capsys):
+    data, w = tiny_dataset_and_weights
+    out = tmp_path / "eval"
+    assert evaluate_main(["--data", str(data), "--format", "twin", "--out", str(out), "--weights", str(w),
+                          "--no-progress", "--threshold", "metal_wire=0.2"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["n_images"] == 3
+    for c in PixelClass:
+        entry = m["per_class"][c.name.lower()]
+        assert "iou" in entry
+    for c in ("apple", "branch", "metal_wire", "background"):
+        assert {"iou", "mask_ap50", "mask_ap50_95"} <= set(m["per_class"][c])
+    assert "apple_instance_ap50" in m and "apple_touching_ap50" in m
+    assert m["model"]["name"] == "w" and len(m["model"]["sha256"]) == 64
+    assert m["thresholds"]["metal_wire"] == pytest.approx(0.2) and m["thresholds"]["apple"] == 0.5
+    assert len(list((out / "overlays").glob("*.png"))) == 3
+    assert "mask AP50" in capsys.readouterr().out

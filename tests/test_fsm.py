@@ -1,0 +1,484 @@
+"""The pure harvest state machine: every state x event, failure paths, retries, skips, policies."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field, replace
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pomona.services.orchestrator import fsm
+from pomona.services.orchestrator.fsm import (
+    Apple,
+    AppleReceived,
+    CloseGripper,
+    Execute,
+    ExecuteDone,
+    FsmConfig,
+    GetApplePose,
+    GripperDone,
+    Machine,
+    OpenGripper,
+    Pause,
+    Phase,
+    PlanApple,
+    PlanBox,
+    PlanDone,
+    PlanHome,
+    RecordAttempt,
+    Resume,
+    SceneUpdated,
+    ServiceLost,
+    ServicesReady,
+    Start,
+    Stop,
+    StopArm,
+    UpdateScene,
+    step,
+)
+
+
+def apple(i: int, x: float = 0.0, dist: float = 0.5, conf: float = 0.9) -> Apple:
+    return Apple(apple_id=i, centre_world_m=(0.3 + x, 0.5, 0.6), radius_m=0.04,
+                 distance_to_camera_m=dist, confidence=conf)
+
+
+@dataclass
+class World:
+    """A scripted environment answering the machine's commands (the test's stand-in for the services).
+
+    ``trees`` is a list of scenes: each scene update returns the apples still on the tree.
+    ``plan_fail``/``grasp_fail``/``exec_fail`` map an apple_id to how many times that fails.
+    """
+
+    apples: list[Apple]
+    plan_fail: dict[int, int] = field(default_factory=dict)
+    grasp_fail: dict[int, int] = field(default_factory=dict)
+    exec_fail: dict[int, int] = field(default_factory=dict)
+    scene_fail: int = 0
+    clock: float = 0.0
+    picked: list[int] = field(default_factory=list)
+    log: list[fsm.Command] = field(default_factory=list)
+    _queue: list[Apple] = field(default_factory=list)
+    _target: Apple | None = None
+    _holding: Apple | None = None
+
+    def tick(self, dt: float = 0.1) -> float:
+        self.clock += dt
+        return self.clock
+
+    def answer(self, c: fsm.Command) -> fsm.Event | None:
+        self.log.append(c)
+        t = self.tick()
+        if isinstance(c, OpenGripper):
+            if self._holding is not None and isinstance(self._last_exec, Execute) and self._last_exec.plan == "box":
+                self.picked.append(self._holding.apple_id)
+                self.apples = [a for a in self.apples if a.apple_id != self._holding.apple_id]
+            self._holding = None
+            return GripperDone(cid=c.cid, ok=True, duration_s=0.5, t_s=t)
+        if isinstance(c, CloseGripper):
+            assert self._target is not None
+            aid = self._target.apple_id
+            if self.grasp_fail.get(aid, 0) > 0:
+                self.grasp_fail[aid] -= 1
+                return GripperDone(cid=c.cid, ok=True, object_detected=False, duration_s=0.6, t_s=t)
+            self._holding = self._target
+            return GripperDone(cid=c.cid, ok=True, object_detected=True, duration_s=0.6, t_s=t)
+        if isinstance(c, PlanHome | PlanBox):
+            return PlanDone(cid=c.cid, ok=True, plan_time_s=0.01, t_s=t)
+        if isinstance(c, PlanApple):
+            self._target = c.apple
+            aid = c.apple.apple_id
+            if self.plan_fail.get(aid, 0) > 0:
+                self.plan_fail[aid] -= 1
+                return PlanDone(cid=c.cid, ok=False, error="no_ik", plan_time_s=0.02, t_s=t)
+            return PlanDone(cid=c.cid, ok=True, plan_time_s=0.02, t_s=t)
+        if isinstance(c, Execute):
+            self._last_exec = c
+            if c.plan == "apple" and c.part == "before_grasp" and self._target is not None:
+                aid = self._target.apple_id
+                if self.exec_fail.get(aid, 0) > 0:
+                    self.exec_fail[aid] -= 1
+                    return ExecuteDone(cid=c.cid, ok=False, status="aborted", duration_s=0.3, t_s=t,
+                                       hard_contacts=1)
+            return ExecuteDone(cid=c.cid, ok=True, duration_s=1.5, soft_contacts=2, t_s=t)
+        if isinstance(c, UpdateScene):
+            if self.scene_fail > 0:
+                self.scene_fail -= 1
+                return SceneUpdated(cid=c.cid, ok=False, message="timeout", t_s=t)
+            self._queue = list(self.apples)
+            return SceneUpdated(cid=c.cid, ok=True, n_apples=len(self._queue), update_ms=80.0, t_s=t)
+        if isinstance(c, GetApplePose):
+            if not self._queue:
+                return AppleReceived(cid=c.cid, ok=True, apple=None, remaining=0, t_s=t)
+            a = self._queue.pop(0)
+            return AppleReceived(cid=c.cid, ok=True, apple=a, remaining=len(self._queue), t_s=t)
+        return None  # RecordAttempt, StopArm: no answer
+
+    _last_exec: fsm.Command | None = None
+
+
+def run(world: World, config: FsmConfig | None = None, max_steps: int = 2000) -> tuple[Machine, list[Phase]]:
+    m = Machine(config=config or FsmConfig())
+    phases = [m.phase]
+    m, cmds = step(m, Start(t_s=world.tick()))
+    phases.append(m.phase)
+    pending = list(cmds)
+    for _ in range(max_steps):
+        if not pending:
+            break
+        c = pending.pop(0)
+        ev = world.answer(c)
+        if ev is None:
+            continue
+        m, new = step(m, ev)
+        if m.phase != phases[-1]:
+            phases.append(m.phase)
+        pending.extend(new)
+    else:
+        raise AssertionError("the machine did not finish")
+    return m, phases
+
+
+def records(world: World) -> list[RecordAttempt]:
+    return [c for c in world.log if isinstance(c, RecordAttempt)]
+
+
+# --------------------------------------------------------------------------- happy paths and policies
+
+
+def test_batch_picks_every_apple_of_one_scene_update_then_finishes():
+    w = World([apple(1), apple(2, x=0.2)])
+    m, phases = run(w)
+    assert m.phase == Phase.DONE and m.placed == 2 and sorted(w.picked) == [1, 2]
+    assert sum(isinstance(c, UpdateScene) for c in w.log) == 2  # one for both apples, one that finds none
+    assert phases[:8] == [Phase.IDLE, Phase.SETUP, Phase.HOME, Phase.INIT, Phase.GET_APPLE_POSE,
+                          Phase.PLAN_AND_EXECUTE, Phase.GRASP, Phase.PLACE]
+    # batch: after the first PLACE the second apple is planned from the box, without going home
+    assert phases[8] == Phase.PLAN_AND_EXECUTE
+    recs = records(w)
+    assert [r.outcome for r in recs] == ["placed", "placed"] and all(r.placed and r.grasp_success for r in recs)
+
+
+def test_every_pick_reperceives_after_each_pick():
+    w = World([apple(1), apple(2, x=0.2), apple(3, x=0.1)])
+    m, _phases = run(w, FsmConfig(perceive="every_pick"))
+    assert m.placed == 3
+    assert sum(isinstance(c, UpdateScene) for c in w.log) == 4
+    assert sum(isinstance(c, PlanHome) for c in w.log) == 4  # initial + after each pick
+
+
+@pytest.mark.parametrize("order,expected", [
+    ("listed", [1, 2, 3]),
+    ("nearest", [3, 1, 2]),
+    ("reachability", [2, 3, 1]),
+])
+def test_pick_order_policies(order, expected):
+    # distances to camera 0.5, 0.9, 0.3; reachability: apple 2 nearest the sweet reach with full confidence
+    a1 = Apple(1, (0.70, 0.5, 0.9), 0.04, distance_to_camera_m=0.5, confidence=0.5)
+    a2 = Apple(2, (0.30, 0.30, 0.40), 0.04, distance_to_camera_m=0.9, confidence=1.0)
+    a3 = Apple(3, (0.45, 0.25, 0.45), 0.04, distance_to_camera_m=0.3, confidence=0.6)
+    w = World([a1, a2, a3])
+    run(w, FsmConfig(order=order))
+    assert [c.apple.apple_id for c in w.log if isinstance(c, PlanApple)] == expected
+
+
+def test_reachability_score_prefers_mid_workspace_and_confidence():
+    cfg = FsmConfig()
+    near_sweet = Apple(1, (0.45, 0.0, 0.24325), 0.04)
+    far = Apple(2, (1.2, 0.0, 0.24325), 0.04)
+    assert fsm.reachability_score(near_sweet, cfg) == pytest.approx(1.0)
+    assert fsm.reachability_score(far, cfg) == 0.0
+    assert fsm.reachability_score(replace(near_sweet, confidence=0.5), cfg) == pytest.approx(0.5)
+
+
+def test_grasp_width_from_radius():
+    assert fsm.grasp_width_m(apple(1), FsmConfig(grasp_squeeze_m=0.01)) == pytest.approx(0.07)
+    tiny = Apple(1, (0, 0, 0), 0.001)
+    assert fsm.grasp_width_m(tiny, FsmConfig()) == 0.0
+
+
+# --------------------------------------------------------------------------- failures, retries, skips
+
+
+def test_plan_failure_retries_then_succeeds_in_batch_mode():
+    w = World([apple(1)], plan_fail={1: 1})
+    m, _ = run(w, FsmConfig(max_failures_per_apple=3))
+    recs = records(w)
+    assert [r.outcome for r in recs] == ["plan_failed", "placed"]
+    assert recs[1].retries == 1 and m.placed == 1
+
+
+def test_apple_skipped_after_n_failures_and_never_tried_again():
+    w = World([apple(1), apple(2, x=0.2)], plan_fail={1: 99})
+    m, _ = run(w, FsmConfig(max_failures_per_apple=3))
+    recs = records(w)
+    apple1 = [r for r in recs if r.apple.apple_id == 1]
+    assert [r.outcome for r in apple1] == ["plan_failed", "plan_failed", "skipped"]
+    assert "skipped after 3 failed tries" in apple1[-1].message and apple1[-1].retries == 2
+    assert m.phase == Phase.DONE and m.placed == 1
+    # re-detected in a later scene update, apple 1 is matched by position and not planned again
+    assert sum(isinstance(c, PlanApple) and c.apple.apple_id == 1 for c in w.log) == 3
+
+
+def test_skip_is_matched_by_position_when_ids_change_between_scene_updates():
+    w = World([apple(1)], grasp_fail={1: 99, 7: 99})
+    cfg = FsmConfig(max_failures_per_apple=2, perceive="every_pick")
+    m = Machine(config=cfg)
+    m, cmds = step(m, Start(t_s=0.0))
+    pending = list(cmds)
+    updates = 0
+    while pending:
+        c = pending.pop(0)
+        if isinstance(c, UpdateScene):
+            updates += 1
+            # the perception numbers the same physical apple differently on every update
+            w.apples = [replace(apple(1), apple_id=updates * 10 + 1)]
+            w.grasp_fail[updates * 10 + 1] = 99
+        ev = w.answer(c)
+        if ev is not None:
+            m, new = step(m, ev)
+            pending.extend(new)
+    assert m.phase == Phase.DONE
+    assert [r.outcome for r in records(w)] == ["grasp_failed", "skipped"]
+
+
+def test_grasp_failure_recovers_opens_retreats_goes_home_and_reperceives():
+    w = World([apple(1)], grasp_fail={1: 1})
+    m, phases = run(w)
+    i = phases.index(Phase.RECOVER)
+    assert phases[i - 1] == Phase.GRASP and phases[i + 1] == Phase.HOME and phases[i + 2] == Phase.INIT
+    cmds_after_close = w.log[next(j for j, c in enumerate(w.log) if isinstance(c, CloseGripper)) + 1:]
+    names = [type(c).__name__ for c in cmds_after_close[:5]]
+    assert names == ["RecordAttempt", "OpenGripper", "Execute", "PlanHome", "Execute"]
+    assert cmds_after_close[2].part == "after_grasp"
+    assert [r.outcome for r in records(w)] == ["grasp_failed", "placed"] and m.placed == 1
+
+
+def test_aborted_approach_records_contacts_and_recovers_without_retreat():
+    w = World([apple(1)], exec_fail={1: 1})
+    m, _phases = run(w)
+    recs = records(w)
+    assert recs[0].outcome == "aborted" and recs[0].hard_contacts == 1
+    i = next(j for j, c in enumerate(w.log) if isinstance(c, RecordAttempt))
+    assert isinstance(w.log[i + 1], OpenGripper) and isinstance(w.log[i + 2], PlanHome)
+    assert m.placed == 1
+
+
+def test_scene_update_failure_is_retried_then_fails_the_machine():
+    m, _ = run(World([apple(1)], scene_fail=1), FsmConfig(max_step_retries=2))
+    assert m.placed == 1
+    m, _phases = run(World([apple(1)], scene_fail=5), FsmConfig(max_step_retries=2))
+    assert m.phase == Phase.FAILED and "INIT/update failed 3 times" in m.detail
+
+
+def test_max_scene_updates_bounds_the_run():
+    w = World([apple(1)], grasp_fail={1: 99})
+    m, _ = run(w, FsmConfig(max_scene_updates=2, max_failures_per_apple=10))
+    assert m.phase == Phase.DONE and "max_scene_updates" in m.detail
+    assert sum(isinstance(c, UpdateScene) for c in w.log) == 2
+
+
+def test_place_plan_is_retried_then_recovers():
+    m = Machine(config=FsmConfig(max_step_retries=1))
+    m = _drive_to(m, Phase.PLACE, "plan")
+    m, c = step(m, PlanDone(cid=m.pending, ok=False, error="no_path", t_s=10.0))
+    assert m.phase == Phase.PLACE and isinstance(c[0], PlanBox)
+    m, c = step(m, PlanDone(cid=m.pending, ok=False, error="no_path", t_s=10.1))
+    assert m.phase == Phase.RECOVER and isinstance(c[0], RecordAttempt) and c[0].outcome == "place_failed"
+
+
+# --------------------------------------------------------------------------- timings with a fake clock
+
+
+def test_stage_timings_and_motion_time_from_event_times():
+    w = World([apple(1)])
+    run(w)
+    r = records(w)[0]
+    wall = dict(r.wall_s)
+    assert set(wall) == {"GET_APPLE_POSE", "PLAN_AND_EXECUTE", "GRASP", "PLACE"}
+    # the World's clock moves 0.1 s per command
+    assert wall["PLAN_AND_EXECUTE"] == pytest.approx(0.2)  # plan + execute
+    assert wall["GRASP"] == pytest.approx(0.2)  # close + retreat
+    assert wall["PLACE"] == pytest.approx(0.3)  # plan + execute + release
+    robot = dict()
+    for k, v in r.robot_s:
+        robot[k] = robot.get(k, 0.0) + v
+    assert robot == pytest.approx({"PLAN_AND_EXECUTE": 1.5, "GRASP": 0.6 + 1.5, "PLACE": 1.5 + 0.5})
+    assert r.plan_time_s == pytest.approx(0.03)
+    assert r.motion_time_s == pytest.approx(0.03 + 5.6)
+    assert r.soft_contacts == 6 and r.hard_contacts == 0 and r.scene_update_ms == 80.0
+
+
+# --------------------------------------------------------------------------- global events in every state
+
+
+def _drive_to(m: Machine, phase: Phase, sub: str) -> Machine:
+    """Run the happy path until the machine is at ``phase``/``sub``."""
+    w = World([apple(1), apple(2, x=0.2)])
+    m, cmds = step(m, Start(t_s=0.0))
+    pending = list(cmds)
+    while (m.phase, m.sub) != (phase, sub):
+        assert pending, f"never reached {phase}/{sub}"
+        ev = w.answer(pending.pop(0))
+        if ev is not None:
+            m, new = step(m, ev)
+            pending.extend(new)
+    return m
+
+
+ACTIVE = [(Phase.SETUP, "open"), (Phase.HOME, "plan"), (Phase.HOME, "execute"), (Phase.INIT, "update"),
+          (Phase.GET_APPLE_POSE, "fetch"), (Phase.PLAN_AND_EXECUTE, "plan"), (Phase.PLAN_AND_EXECUTE, "execute"),
+          (Phase.GRASP, "close"), (Phase.GRASP, "retreat"), (Phase.PLACE, "plan"), (Phase.PLACE, "execute"),
+          (Phase.PLACE, "release")]
+IN_TRY = {Phase.PLAN_AND_EXECUTE, Phase.GRASP, Phase.PLACE}
+
+
+@pytest.mark.parametrize("phase,sub", ACTIVE)
+def test_stop_in_every_state(phase, sub):
+    m = _drive_to(Machine(), phase, sub)
+    m2, cmds = step(m, Stop(reason="operator", t_s=99.0))
+    assert m2.phase == Phase.STOPPED and isinstance(cmds[-1], StopArm)
+    recs = [c for c in cmds if isinstance(c, RecordAttempt)]
+    assert len(recs) == (1 if phase in IN_TRY else 0)
+    assert all(r.outcome == "aborted" for r in recs)
+    # terminal: nothing moves it any more
+    assert step(m2, Start(t_s=100.0)) == (m2, [])
+
+
+@pytest.mark.parametrize("phase,sub", ACTIVE)
+def test_lost_service_in_every_state_waits_then_restarts_from_setup(phase, sub):
+    m = _drive_to(Machine(), phase, sub)
+    pending = m.pending
+    m2, cmds = step(m, ServiceLost(service="perception", t_s=5.0))
+    assert m2.phase == Phase.WAIT_SERVICES and m2.queue == () and isinstance(cmds[-1], StopArm)
+    # the reply that was in flight is stale now and is ignored
+    stale = GripperDone(cid=pending, ok=True, t_s=5.1)
+    assert step(m2, stale) == (m2, [])
+    m3, cmds = step(m2, ServicesReady(t_s=6.0))
+    assert m3.phase == Phase.SETUP and isinstance(cmds[0], OpenGripper)
+
+
+@pytest.mark.parametrize("phase,sub", ACTIVE)
+def test_every_result_type_with_a_stale_cid_is_ignored_in_every_state(phase, sub):
+    m = _drive_to(Machine(), phase, sub)
+    for ev in _all_results(cid=m.pending + 100):
+        assert step(m, ev) == (m, [])
+
+
+@pytest.mark.parametrize("phase,sub", ACTIVE)
+def test_an_unexpected_result_type_with_the_awaited_cid_is_an_error(phase, sub):
+    m = _drive_to(Machine(), phase, sub)
+    expected = {
+        "open": GripperDone, "release": GripperDone, "close": GripperDone, "plan": PlanDone,
+        "execute": ExecuteDone, "retreat": ExecuteDone, "update": SceneUpdated, "fetch": AppleReceived,
+    }[sub]
+    for ev in _all_results(cid=m.pending):
+        if isinstance(ev, expected):
+            continue
+        with pytest.raises(ValueError, match="is not expected in"):
+            step(m, ev)
+
+
+def _all_results(cid: int) -> list[fsm.Result]:
+    return [GripperDone(cid=cid, ok=True), PlanDone(cid=cid, ok=True), ExecuteDone(cid=cid, ok=True),
+            SceneUpdated(cid=cid, ok=True), AppleReceived(cid=cid, ok=True)]
+
+
+def test_start_is_ignored_unless_idle_and_services_ready_unless_waiting():
+    m = _drive_to(Machine(), Phase.INIT, "update")
+    assert step(m, Start(t_s=1.0)) == (m, [])
+    assert step(m, ServicesReady(t_s=1.0)) == (m, [])
+    idle = Machine()
+    m2, cmds = step(idle, ServiceLost(service="arm"))
+    assert m2.phase == Phase.IDLE and cmds == []
+
+
+@pytest.mark.parametrize("terminal", sorted(fsm.TERMINAL, key=lambda p: p.value))
+def test_terminal_states_absorb_every_event(terminal):
+    m = replace(Machine(), phase=terminal)
+    events = [Start(), Stop(), Pause(), Resume(), ServicesReady(), ServiceLost(service="x"), *_all_results(0)]
+    for ev in events:
+        assert step(m, ev) == (m, [])
+
+
+def test_pause_takes_effect_between_apples_and_resume_continues():
+    w = World([apple(1), apple(2, x=0.2)])
+    m = _drive_to(Machine(), Phase.GRASP, "close")
+    m, _ = step(m, Pause(t_s=1.0))
+    assert m.phase == Phase.GRASP and m.pause_requested
+    pending = [CloseGripper(m.pending, 0.07)]
+    w._target = apple(1)
+    while pending and m.phase != Phase.PAUSED:
+        ev = w.answer(pending.pop(0))
+        if ev is not None:
+            m, new = step(m, ev)
+            pending.extend(new)
+    assert m.phase == Phase.PAUSED and m.placed == 1 and m.pending == 0
+    m, cmds = step(m, Resume(t_s=50.0))
+    assert m.phase == Phase.PLAN_AND_EXECUTE and isinstance(cmds[0], PlanApple)
+    assert cmds[0].apple.apple_id == 2
+
+
+def test_pause_and_resume_in_idle_and_resume_without_pause():
+    assert step(Machine(), Pause()) == (Machine(), [])
+    m = _drive_to(Machine(), Phase.HOME, "plan")
+    m2, _ = step(replace(m, pause_requested=True), Resume())
+    assert not m2.pause_requested and m2.phase == Phase.HOME
+
+
+# --------------------------------------------------------------------------- config validation
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"perceive": "sometimes"}, "perceive policy"),
+    ({"order": "random"}, "order policy"),
+    ({"max_failures_per_apple": 0}, "max_failures_per_apple"),
+    ({"max_step_retries": -1}, "max_step_retries"),
+    ({"match_tolerance_m": 0.0}, "match_tolerance_m"),
+])
+def test_bad_config_is_refused(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        FsmConfig(**kwargs)
+
+
+def test_enter_refuses_phases_without_a_first_step():
+    with pytest.raises(ValueError, match="no first step"):
+        fsm.enter(Machine(), Phase.GRASP)
+
+
+# --------------------------------------------------------------------------- property: random worlds always end
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(0, 4), fails=st.lists(st.tuples(st.sampled_from(["plan", "grasp", "exec"]),
+                                                    st.integers(0, 3), st.integers(1, 5)), max_size=6),
+       perceive=st.sampled_from(fsm.PERCEIVE_POLICIES), order=st.sampled_from(fsm.ORDER_POLICIES),
+       n_fail=st.integers(1, 3))
+def test_random_worlds_terminate_with_consistent_records(n, fails, perceive, order, n_fail):
+    apples = [apple(i, x=0.1 * i, dist=0.3 + 0.07 * ((i * 5) % 4)) for i in range(n)]
+    w = World(apples)
+    for kind, aid, k in fails:
+        getattr(w, f"{kind}_fail")[aid] = k
+    m, _ = run(w, FsmConfig(perceive=perceive, order=order, max_failures_per_apple=n_fail, max_scene_updates=60))
+    assert m.phase == Phase.DONE
+    recs = records(w)
+    assert len(recs) == m.attempts and [r.attempt_id for r in recs] == list(range(1, m.attempts + 1))
+    assert m.placed == sum(r.placed for r in recs) == len(w.picked) == len(set(w.picked))
+    for a in apples:
+        mine = [r for r in recs if r.apple.apple_id == a.apple_id]
+        assert len(mine) <= n_fail
+        placed = [r for r in mine if r.placed]
+        assert len(placed) <= 1
+        # an apple is either placed, or skipped after exactly n_fail failed tries
+        assert placed or (len(mine) == n_fail and mine[-1].outcome == "skipped")
+        assert [r.retries for r in mine] == list(range(len(mine)))
+
+
+def test_cids_are_unique_and_increasing():
+    w = World([apple(1), apple(2, x=0.2)])
+    run(w)
+    cids = [c.cid for c in w.log if hasattr(c, "cid")]
+    assert cids == sorted(cids) and len(set(cids)) == len(cids)
+    assert list(itertools.islice(cids, 1)) == [1]

@@ -1,0 +1,155 @@
+"""ik.py: random reachable poses (FK of seeded random q) are solved, checked with an independent FK;
+unreachable ones fail cleanly with the problem attached; bad problems are refused."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pomona.common import frames as fr
+from pomona.common.ik import IkError, IkFailedError, IkProblem, IkSolver, solve_ik
+from pomona.common.robot import CAMERA_OPTICAL_FRAME, TOOL_FRAME, Gen3Lite
+
+SEED = 11
+POS_TOL_M = 1e-4
+ROT_TOL_RAD = 1e-3
+
+
+@pytest.fixture(scope="module")
+def robot() -> Gen3Lite:
+    return Gen3Lite()
+
+
+@pytest.fixture(scope="module")
+def solver() -> IkSolver:
+    return IkSolver(Gen3Lite())  # its own model instance, so FK checks below are independent
+
+
+def _targets(robot: Gen3Lite, n: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        q = robot.random_q(rng)
+        out.append((q, robot.fk(q)))
+    return out
+
+
+@pytest.mark.parametrize("mode", ["pose", "approach"])
+def test_random_reachable_poses(robot: Gen3Lite, solver: IkSolver, mode: str) -> None:
+    failures = []
+    for k, (_, T) in enumerate(_targets(robot, 100, SEED)):
+        res = solver.solve(IkProblem(T, mode=mode), rng=k)  # type: ignore[arg-type]
+        if not res.success:
+            failures.append((k, res.reason, res.position_error_m, res.rotation_error_rad))
+            continue
+        assert robot.within_limits(res.q)
+        T_got = robot.fk(res.q)
+        assert np.linalg.norm(T_got[:3, 3] - T[:3, 3]) < POS_TOL_M
+        if mode == "pose":
+            assert fr.rotation_angle_between(T_got[:3, :3], T[:3, :3]) < ROT_TOL_RAD
+        else:
+            assert math.acos(min(1.0, float(T_got[:3, 2] @ T[:3, 2]))) < ROT_TOL_RAD
+        assert res.position_error_m < POS_TOL_M and res.rotation_error_rad < ROT_TOL_RAD
+        assert res.seeds_tried >= 1 and res.iterations >= 1 and res.reason == ""
+    assert not failures, failures
+
+
+def test_approach_mode_leaves_roll_free(robot: Gen3Lite, solver: IkSolver) -> None:
+    """The roll about the approach axis is free: the unrolled configuration already solves a rolled target."""
+    q = robot.named_pose("home")
+    T = robot.fk(q)
+    T_rolled = T @ fr.make_transform(fr.rot_z(2.0), None)
+    res = solver.solve(IkProblem(T_rolled, mode="approach"), seeds=[q])
+    assert res.success and res.seed_index == 0 and res.iterations == 0  # the seed already satisfies it
+    res = solver.solve(IkProblem.from_position_and_axis(T[:3, 3] + [0.0, 0.0, 0.05], T[:3, 2]))
+    assert res.success
+    np.testing.assert_allclose(robot.fk(res.q)[:3, 2], T[:3, 2], atol=2e-3)
+
+
+def test_seed_near_solution_stays_near(robot: Gen3Lite, solver: IkSolver) -> None:
+    rng = np.random.default_rng(SEED)
+    for q_true, T in _targets(robot, 20, SEED + 1):
+        q_seed = robot.clamp(q_true + rng.normal(scale=0.03, size=6))
+        res = solver.solve(IkProblem(T), seeds=[q_seed])
+        assert res.success and res.seed_index == 0
+        assert np.max(np.abs(res.q - q_true)) < 0.01
+
+
+def test_deterministic(robot: Gen3Lite, solver: IkSolver) -> None:
+    _, T = _targets(robot, 1, SEED + 2)[0]
+    a = solver.solve(IkProblem(T), rng=3)
+    b = solver.solve(IkProblem(T), rng=np.random.default_rng(3))
+    np.testing.assert_array_equal(a.q, b.q)
+
+
+def test_limit_margin_and_world_targets(robot: Gen3Lite) -> None:
+    T_world_base = fr.make_transform(fr.rot_z(0.4), [0.2, -0.1, 0.3])
+    margin = 0.1
+    solved = 0
+    for k, (_, T) in enumerate(_targets(robot, 10, SEED + 3)):
+        problem = IkProblem.from_world(T_world_base @ T, T_world_base, limit_margin_rad=margin)
+        np.testing.assert_allclose(problem.T_base_target, T, atol=1e-12)
+        res = solve_ik(problem, robot, rng=k)
+        if res.success:  # a target near a limit may need the margin; then it fails cleanly
+            solved += 1
+            assert np.all(res.q >= robot.lower_limits_rad + margin - 1e-12)
+            assert np.all(res.q <= robot.upper_limits_rad - margin + 1e-12)
+        else:
+            assert res.reason == "not_converged"
+    assert solved >= 8
+
+
+def test_other_frame(robot: Gen3Lite, solver: IkSolver) -> None:
+    q = robot.named_pose("home")
+    T = robot.fk(q, CAMERA_OPTICAL_FRAME) @ fr.make_transform(fr.rot_x(0.2), [0.02, 0.0, 0.0])
+    res = solver.solve(IkProblem(T, frame=CAMERA_OPTICAL_FRAME), seeds=[q])
+    assert res.success
+    np.testing.assert_allclose(robot.fk(res.q, CAMERA_OPTICAL_FRAME), T, atol=1e-4)
+
+
+def test_unreachable_fails_cleanly(robot: Gen3Lite, solver: IkSolver) -> None:
+    far = IkProblem(fr.make_transform(None, [1.5, 0.0, 0.3]))
+    res = solver.solve(far)
+    assert not res.success and res.reason == "out_of_reach" and res.iterations == 0
+    assert res.problem is far
+    with pytest.raises(IkFailedError, match="out_of_reach") as info:
+        res.raise_if_failed()
+    assert info.value.problem is far and info.value.result is res
+    # inside the quick bound (0.799 m from the shoulder) but beyond the real reach (0.764 m)
+    just_out = IkProblem.from_position_and_axis([0.785, 0.0, 0.24325], [1, 0, 0], max_seeds=5)
+    res = solver.solve(just_out)
+    assert not res.success and res.reason == "not_converged"
+    assert res.seeds_tried == 5
+    assert robot.within_limits(res.q)
+    assert 0.015 < res.position_error_m < 0.1  # the best attempt stretched towards it
+    with pytest.raises(IkFailedError, match="not_converged"):
+        res.raise_if_failed()
+
+
+@pytest.mark.parametrize(
+    ("make", "match"),
+    [
+        (lambda: IkProblem(np.eye(4), mode="full"), "mode"),  # type: ignore[arg-type]
+        (lambda: IkProblem(np.eye(3)), "T_base_target"),
+        (lambda: IkProblem(np.eye(4), position_tol_m=-1.0), "position_tol_m"),
+        (lambda: IkProblem(np.eye(4), max_seeds=0), "max_seeds"),
+        (lambda: IkProblem(np.eye(4), limit_margin_rad=2.0), "limit_margin_rad"),
+    ],
+)
+def test_bad_problems(make, match) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def test_bad_solve_arguments(solver: IkSolver) -> None:
+    with pytest.raises(IkError, match=r"seeds\[1\]"):
+        solver.solve(IkProblem(np.eye(4)), seeds=[np.zeros(6), np.zeros(5)])
+    with pytest.raises(IkError, match="frame"):
+        solver.solve(IkProblem(np.eye(4), frame="gripper"))
+    with pytest.raises(IkError, match="IkProblem"):
+        solver.solve(np.eye(4))  # type: ignore[arg-type]
+
+
+def test_tool_frame_default(solver: IkSolver) -> None:
+    assert IkProblem(np.eye(4)).frame == TOOL_FRAME

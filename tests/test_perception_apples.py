@@ -1,0 +1,136 @@
+"""Sphere fits (robust vs the thesis baseline), grasp orientation and the apple queue."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from perception_synth import partial_sphere_cloud
+from pomona.common import frames
+from pomona.common.messages import AppleDetection
+from pomona.services.perception import apples as ap
+
+
+def _random_apple(rng):
+    c = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.15, 0.15), rng.uniform(0.35, 0.9)])
+    return c, rng.uniform(0.03, 0.05)
+
+
+def test_algebraic_fit_is_exact_without_noise():
+    rng = np.random.default_rng(0)
+    c, r = np.array([0.1, -0.05, 0.6]), 0.04
+    p = partial_sphere_cloud(rng, c, r, n=200, outlier_fraction=0.0, fx=1e9)  # fx huge: no noise
+    cc, rr = ap.fit_sphere_algebraic(p)
+    np.testing.assert_allclose(cc, c, atol=1e-9)
+    assert abs(rr - r) < 1e-9
+
+
+def test_robust_fit_beats_the_thesis_baseline_on_noisy_caps_with_outliers():
+    tool_cam = np.array([0.0, 0.055, 0.08])
+    err = {ap.ROBUST: [], ap.THESIS_BASELINE: []}
+    rerr = {ap.ROBUST: [], ap.THESIS_BASELINE: []}
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        c, r = _random_apple(rng)
+        p = partial_sphere_cloud(rng, c, r, n=600, cap_deg=rng.uniform(50, 80), outlier_fraction=0.15)
+        robust = ap.fit_sphere_robust(p, rng=np.random.default_rng(seed))
+        base = ap.fit_thesis_baseline(p, tool_cam)
+        for fit in (robust, base):
+            err[fit.method].append(np.linalg.norm(fit.centre_m - c))
+            rerr[fit.method].append(abs(fit.radius_m - r))
+    med = {k: float(np.median(v)) for k, v in err.items()}
+    rmed = {k: float(np.median(v)) for k, v in rerr.items()}
+    assert med[ap.ROBUST] < 0.003, med
+    assert rmed[ap.ROBUST] < 0.002, rmed
+    assert med[ap.ROBUST] < 0.5 * med[ap.THESIS_BASELINE], med
+    assert rmed[ap.ROBUST] < rmed[ap.THESIS_BASELINE], rmed
+
+
+def test_robust_fit_keeps_the_radius_in_range():
+    rng = np.random.default_rng(7)
+    c = np.array([0.0, 0.0, 0.5])
+    # a nearly flat patch (a huge sphere) must not come back as a 1 m apple
+    p = partial_sphere_cloud(rng, c + np.array([0, 0, 0.95]), 1.0, n=400, cap_deg=3, outlier_fraction=0.0)
+    fit = ap.fit_sphere_robust(p)
+    lo, hi = ap.RobustFitConfig().radius_range_m
+    assert lo <= fit.radius_m <= hi
+    assert fit.radius_clamped
+    with pytest.raises(ap.SphereFitError, match="at least"):
+        ap.fit_sphere_robust(p[:5])
+
+
+def test_thesis_baseline_is_the_thesis_formula():
+    p = np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0], [0.0, 0.1, 1.0], [0.1, 0.1, 1.2], [0.05, 0.05, 1.1]])
+    tool = np.array([0.0, 0.0, 0.0])
+    fit = ap.fit_thesis_baseline(p, tool, ap.BaselineConfig(shift_m=0.03, radius_fraction=0.2))
+    mean = p.mean(axis=0)
+    centre = mean + 0.03 * mean / np.linalg.norm(mean)
+    np.testing.assert_allclose(fit.centre_m, centre)
+    d = np.sort(np.linalg.norm(p - centre, axis=1))
+    assert fit.radius_m == pytest.approx(d[:1].mean())  # 20 % of 5 points = 1
+
+
+def _rot(q):
+    return frames.quat_xyzw_to_matrix(q)
+
+
+@pytest.mark.parametrize("apple", [(0.6, 0.7, 0.9), (0.3, 0.5, 0.2), (-0.2, 0.6, 0.45)])
+def test_grasp_orientation_follows_the_thesis(apple):
+    tool = np.array([0.3, 0.2, 0.45])
+    apple = np.array(apple)
+    v = (apple - tool) / np.linalg.norm(apple - tool)
+    lit = _rot(ap.grasp_orientation_thesis_literal(tool, apple))
+    # reference: rotation z -> v by the thesis's axis/angle, then Ry(180) and Rz(90) in the current frame
+    axis = np.cross([0, 0, 1.0], v)
+    r0 = frames.axis_angle_to_matrix(axis, math.acos(v[2]))
+    ref = r0 @ frames.rot_y(math.pi) @ frames.rot_z(math.pi / 2)
+    np.testing.assert_allclose(lit, ref, atol=1e-12)
+    np.testing.assert_allclose(lit[:, 2], -v, atol=1e-12)  # the thesis's frame looks back at the tool
+    wire = _rot(ap.grasp_orientation(tool, apple))
+    np.testing.assert_allclose(wire[:, 2], v, atol=1e-12)  # on the wire z is the approach
+    np.testing.assert_allclose(wire[:, 0], lit[:, 0], atol=1e-12)  # same finger axis
+    np.testing.assert_allclose(wire @ wire.T, np.eye(3), atol=1e-12)
+
+
+@pytest.mark.parametrize("dz", [1.0, -1.0])
+def test_grasp_orientation_degenerate_vertical_direction(dz):
+    tool = np.array([0.1, 0.2, 0.5])
+    apple = tool + np.array([0.0, 0.0, 0.3 * dz])
+    for fn, sign in ((ap.grasp_orientation, 1.0), (ap.grasp_orientation_thesis_literal, -1.0)):
+        q = fn(tool, apple)
+        assert np.all(np.isfinite(q)) and abs(np.linalg.norm(q) - 1) < 1e-12
+        r = _rot(q)
+        np.testing.assert_allclose(r[:, 2], [0, 0, sign * dz], atol=1e-12)
+        # continuous with a nearly vertical direction (no flip of the approach axis)
+        r_near = _rot(fn(tool, apple + np.array([1e-7, 0, 0])))
+        np.testing.assert_allclose(r_near[:, 2], r[:, 2], atol=1e-5)
+    with pytest.raises(ValueError, match="distinct"):
+        ap.grasp_orientation(tool, tool)
+
+
+def _det(i, dist, z=0.5, conf=0.9):
+    return AppleDetection(apple_id=i, centre_world_m=np.array([0.0, 0.5, z]),
+                          orientation_world_xyzw=np.array([0, 0, 0, 1.0]), radius_m=0.04,
+                          distance_to_camera_m=dist, confidence=conf)
+
+
+def test_queue_pops_nearest_first_then_reports_empty():
+    q = ap.AppleQueue("nearest")
+    q.replace([_det(1, 0.9), _det(2, 0.4), _det(3, 0.6)])
+    got = []
+    while True:
+        d, left = q.pop()
+        if d is None:
+            assert left == 0
+            break
+        got.append((d.apple_id, left))
+    assert got == [(2, 2), (3, 1), (1, 0)]
+    with pytest.raises(ValueError, match="queue order"):
+        ap.AppleQueue("random")
+
+
+def test_petiole_sits_on_top_of_the_apple():
+    bottom, top = ap.petiole_segment_world(np.array([0.1, 0.5, 0.8]), 0.04, ap.PetioleConfig(length_m=0.03))
+    np.testing.assert_allclose(bottom, [0.1, 0.5, 0.84])
+    np.testing.assert_allclose(top, [0.1, 0.5, 0.87])

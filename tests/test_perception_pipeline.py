@@ -1,0 +1,120 @@
+"""The pure scene update on synthetic sphere frames: clouds in world, apples, bad frames."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from perception_synth import pose_looking, sphere_scene
+from pomona.common import frames
+from pomona.common.messages import PixelClass, RgbdFrame
+from pomona.services.perception import apples as ap
+from pomona.services.perception.masks import Segmentation
+from pomona.services.perception.pipeline import (
+    BadFrameError,
+    PerceptionConfig,
+    camera_to_tool_transform,
+    run_scene_update,
+)
+
+SPHERES_CAM = [(np.array([0.05, 0.02, 0.55]), 0.04), (np.array([-0.12, -0.05, 0.7]), 0.035),
+               (np.array([-0.04, -0.05, 0.7]), 0.045)]  # the last two touch
+
+
+def _scene(seed=0, dilate_px=2):
+    rng = np.random.default_rng(seed)
+    t_world_cam = pose_looking(np.array([0.4, 0.1, 0.5]), np.array([0.45, 0.8, 0.9]))
+    frame, cls, inst, _ = sphere_scene(rng, SPHERES_CAM, t_world_cam=t_world_cam)
+    if dilate_px:  # a segmentation a little too big, as a real one is: flying pixels at the rims
+        import cv2
+        k = np.ones((2 * dilate_px + 1,) * 2, np.uint8)
+        for i in range(len(SPHERES_CAM)):
+            grown = cv2.dilate((inst == i).astype(np.uint8), k).astype(bool) & (inst == -1)
+            cls[grown], inst[grown] = PixelClass.APPLE, i
+    return frame, Segmentation(cls, inst), t_world_cam
+
+
+def test_scene_update_finds_the_apples_in_world():
+    frame, seg, t_world_cam = _scene()
+    out = run_scene_update(frame, seg, PerceptionConfig(apple_erosion_px=3))
+    assert len(out.detections) == 3
+    truth = {i: (frames.transform_points(t_world_cam, c), r) for i, (c, r) in enumerate(SPHERES_CAM)}
+    for det in out.detections:
+        c, r = truth[det.apple_id]
+        assert np.linalg.norm(det.centre_world_m - c) < 0.004, det
+        assert abs(det.radius_m - r) < 0.003
+        assert det.method == "robust"
+        # z of the grasp frame points from the tool at capture towards the apple
+        tool = out.tool_pose_world[:3, 3]
+        z = frames.quat_xyzw_to_matrix(det.orientation_world_xyzw)[:, 2]
+        np.testing.assert_allclose(z, (c - tool) / np.linalg.norm(c - tool), atol=0.01)
+    dists = [d.distance_to_camera_m for d in out.detections]
+    assert dists == sorted(dists)  # nearest first
+    # the baseline was computed on the same points
+    for est in out.estimates:
+        assert set(est.fits_world) == {ap.ROBUST, ap.THESIS_BASELINE}
+
+
+def test_clouds_are_world_frame_voxelised_and_labelled():
+    frame, seg, t_world_cam = _scene()
+    out = run_scene_update(frame, seg, PerceptionConfig(voxel_m=0.01, camera_clouds=True, cloud_classes=tuple(PixelClass)))
+    bg = out.clouds_world[PixelClass.BACKGROUND]
+    assert bg.frame_id == "world" and bg.xyz_m.shape[0] > 100
+    # the wall is at z = 1.6 m in the optical frame
+    cam = out.clouds_camera[PixelClass.BACKGROUND]
+    assert abs(float(np.median(cam.xyz_m[:, 2])) - 1.6) < 0.01
+    np.testing.assert_allclose(frames.transform_points(t_world_cam, cam.xyz_m), bg.xyz_m, atol=1e-4)
+    # one point per 1 cm voxel
+    cells = np.floor(bg.xyz_m / 0.01).astype(np.int64)
+    assert np.unique(cells, axis=0).shape[0] == bg.xyz_m.shape[0]
+    apple = out.clouds_world[PixelClass.APPLE]
+    assert set(np.unique(apple.instance_id).tolist()) == {0, 1, 2}
+    assert np.all(apple.class_id == PixelClass.APPLE)
+    assert out.labels.class_id.shape == (240, 320)
+    assert set(out.timings_ms) >= {"masks", "deprojection", "apples"}
+
+
+def test_robust_beats_baseline_on_flying_pixels():
+    frame, seg, t_world_cam = _scene(dilate_px=3)
+    out = run_scene_update(frame, seg, PerceptionConfig(apple_erosion_px=0))
+    errs = {m: [] for m in ap.METHODS}
+    for est in out.estimates:
+        c = frames.transform_points(t_world_cam, SPHERES_CAM[est.instance_id][0])
+        for m, fit in est.fits_world.items():
+            errs[m].append(np.linalg.norm(fit.centre_m - c))
+    assert max(errs[ap.ROBUST]) < 0.005
+    assert np.median(errs[ap.ROBUST]) < np.median(errs[ap.THESIS_BASELINE])
+
+
+def test_camera_to_tool_is_the_fixed_gripper_transform():
+    t = camera_to_tool_transform()
+    # tool_frame is 0.13 m out along the gripper axis; the camera 0.0475 m out and 0.055 m off-axis
+    np.testing.assert_allclose(t[:3, 3], [0.0, 0.055, 0.13 - 0.0475], atol=1e-9)
+    np.testing.assert_allclose(t[:3, 2], [0, 0, 1], atol=1e-9)  # both look along the approach
+
+
+def _replace(frame: RgbdFrame, **kw) -> RgbdFrame:
+    d = {f.name: getattr(frame, f.name) for f in dataclasses.fields(frame)}
+    d.update(kw)
+    obj = object.__new__(RgbdFrame)  # bypass __post_init__: these frames are bad on purpose
+    for k, v in d.items():
+        object.__setattr__(obj, k, v)
+    return obj
+
+
+def test_bad_frames_raise_with_the_reason():
+    frame, seg, _ = _scene()
+    with pytest.raises(BadFrameError, match="zero everywhere"):
+        run_scene_update(_replace(frame, depth=np.zeros_like(frame.depth)), seg)
+    with pytest.raises(BadFrameError, match="depth must be uint16"):
+        run_scene_update(_replace(frame, depth=frame.depth[:, :-2]), seg)
+    with pytest.raises(BadFrameError, match="color must be"):
+        run_scene_update(_replace(frame, color=frame.color[:-1]), seg)
+    with pytest.raises(BadFrameError, match="camera_pose_world"):
+        run_scene_update(_replace(frame, camera_pose_world=None), seg)
+    with pytest.raises(BadFrameError, match="segmentation is"):
+        run_scene_update(frame, Segmentation(seg.class_map[:-1], seg.instance_map[:-1]))
+    bad_intr = dataclasses.replace(frame.intrinsics, fx=float("nan"))
+    with pytest.raises(BadFrameError, match="finite"):
+        run_scene_update(_replace(frame, intrinsics=bad_intr), seg)

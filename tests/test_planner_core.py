@@ -1,0 +1,202 @@
+"""Planner core: scene, checker vs independent validator, timing limits, wire refusal, ground truth."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pomona.bench import planner as bench
+from pomona.common import robot as robot_lib
+from pomona.common import robot_description as rd
+from pomona.common.messages import ARM_JOINT_NAMES, PlanError, PlanRequest
+from pomona.services.planner import robot_model, timing
+from pomona.services.planner.core import PlanFailure, Planner, PlannerConfig, build_problem
+from pomona.services.planner.scene import build_scene, voxelize
+from pomona.services.planner.validator import TrajectoryValidator, link_poses
+from pomona.sim.generate import START_JOINTS_RAD, generate_scene
+
+SEED = 1003  # held-out scene with reachable apples
+Q_START = np.array(START_JOINTS_RAD)
+
+
+@pytest.fixture(scope="module")
+def world():
+    sc = generate_scene(SEED)
+    clouds, apples = bench.oracle_perception(sc)
+    ps = build_scene(bench.scene_config_for(sc), clouds, apples)
+    return sc, ps
+
+
+def test_voxelize_contains_every_point():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.5, 0.5, (2000, 3))
+    vox = voxelize(pts, 0.01)
+    keys = {tuple(np.floor(v / 0.01).astype(int)) for v in vox}
+    assert all(tuple(np.floor(p / 0.01).astype(int)) in keys for p in pts)
+    assert len(vox) == len(keys)
+
+
+def test_scene_crops_and_counts(world):
+    _, ps = world
+    assert ps.n_hard_voxels > 1000 and ps.n_soft_voxels > 100
+    assert np.all(np.linalg.norm(ps.hard_points_base_m, axis=1) <= ps.config.max_range_m + 1e-9)
+    assert np.all(ps.hard_points_base_m[:, 2] >= -ps.config.crop_below_base_m - 1e-9)
+    s = ps.summary()
+    assert s.n_apples == len(ps.apples) and s.resolution_m == 0.01
+
+
+def test_validator_fk_matches_pinocchio():
+    rob = robot_lib.Gen3Lite()
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        q = rng.uniform(rd.lower_limits_rad(), rd.upper_limits_rad())
+        np.testing.assert_allclose(link_poses(q)["tool_frame"], rob.fk(q, "tool_frame"), atol=1e-9)
+
+
+def test_lipschitz_constants_bound_displacement():
+    rob = robot_lib.Gen3Lite()
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        q = rng.uniform(rd.lower_limits_rad(), rd.upper_limits_rad())
+        dq = rng.normal(0, 0.01, 6)
+        a = rob.collision_shapes_world(q)
+        b = rob.collision_shapes_world(q + dq)
+        moved = 0.0
+        for sa, sb in zip(a, b, strict=True):
+            if sa.kind == "capsule":
+                pa, pb = np.array(sa.endpoints()), np.array(sb.endpoints())
+                extra = sa.radius_m
+            else:
+                corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * sa.half_extents_m
+                pa = corners @ sa.T_frame_shape[:3, :3].T + sa.T_frame_shape[:3, 3]
+                pb = corners @ sb.T_frame_shape[:3, :3].T + sb.T_frame_shape[:3, 3]
+                extra = 0.0
+            rot = np.linalg.norm(sb.T_frame_shape[:3, :3] - sa.T_frame_shape[:3, :3], 2)
+            moved = max(moved, float(np.max(np.linalg.norm(pb - pa, axis=1))) + rot * extra)
+        assert moved <= float(robot_model.displacement_bound_m(dq)) * 1.05 + 1e-6
+
+
+def test_checker_agrees_with_independent_validator(world):
+    """Checker (coal, padded) free => validator (fcl, unpadded) free; validator hit => checker hit."""
+    _, ps = world
+    planner = Planner(ps)
+    chk = planner.checker(None)
+    val = TrajectoryValidator(ps, None)
+    rng = np.random.default_rng(3)
+    n_free = n_hit = 0
+    for _ in range(300):
+        q = rng.uniform(rd.lower_limits_rad(), rd.upper_limits_rad())
+        c = chk.in_collision(q)
+        v = val._config_hits(q)
+        if not c:
+            n_free += 1
+            assert v == "", f"checker free but validator hit {v} at {q}"
+        if v:
+            n_hit += 1
+            assert c
+    assert n_free > 30 and n_hit > 10  # both outcomes are exercised
+
+
+@pytest.mark.parametrize("kind", ["linear", "toppra"])
+def test_timing_respects_limits(kind):
+    rng = np.random.default_rng(4)
+    path = np.cumsum(rng.normal(0, 0.3, (5, 6)), axis=0)
+    traj = timing.time_linear(path, 0.8, "x") if kind == "linear" else timing.time_toppra(path, 0.8, "x")
+    assert traj is not None
+    v, a = timing.limits(0.8)
+    dt = np.diff(traj.times_s)
+    vel = np.diff(traj.positions_rad, axis=0) / dt[:, None]
+    assert np.all(np.abs(vel) <= v * 1.001 + 1e-9)
+    assert np.all(np.abs(traj.velocities_rad_s) <= v * 1.001 + 1e-9)
+    assert np.all(np.abs(traj.accelerations_rad_s2) <= a * 1.001 + 1e-6)
+    assert timing.check_limits(traj, 0.8) == []
+    np.testing.assert_allclose(traj.positions_rad[0], path[0])
+    np.testing.assert_allclose(traj.positions_rad[-1], path[-1])
+    assert traj.joint_names == list(ARM_JOINT_NAMES)
+
+
+def test_lower_bound_is_met_by_a_straight_move():
+    q0, q1 = np.zeros(6), np.array([1.0, -0.5, 0.8, 0.2, -1.0, 2.0])
+    traj = timing.time_linear(np.stack([q0, q1]), 0.8, "x")
+    lb = timing.lower_bound_s(q0, q1, 0.8)
+    assert lb <= traj.duration_s + 1e-9
+
+
+def _plan_apple(ps, aid, cfg=None):
+    cfg = cfg or PlannerConfig()
+    planner = Planner(ps, cfg)
+    req = PlanRequest(f"t-{aid}", Q_START, "apple", apple_id=aid, timeout_s=2.0)
+    return planner.solve(build_problem(req, ps, cfg))
+
+
+@pytest.mark.slow
+def test_returned_trajectories_do_not_collide_in_ground_truth(world):
+    sc, ps = world
+    judge = bench.GroundTruthJudge(sc)
+    n_ok = 0
+    for aid in ps.apples:
+        try:
+            res = _plan_apple(ps, aid)
+        except PlanFailure:
+            continue
+        n_ok += 1
+        assert [s.label for s in res.segments] == ["to_pregrasp", "approach", "retreat"]
+        for s in res.segments:
+            r = judge.judge_trajectory(s.positions_rad, f"apple_{aid}")
+            assert r.hard == [], (aid, s.label, r.hard)
+            assert timing.check_limits(s, 0.8) == []
+        np.testing.assert_allclose(res.segments[0].positions_rad[0], Q_START)
+    assert n_ok >= 1
+
+
+@pytest.mark.slow
+def test_apple_behind_a_wire_is_refused_or_reached_around(world):
+    from pomona.sim.scene import Wire
+
+    sc, ps = world
+    reachable = []
+    for aid in ps.apples:
+        try:
+            _plan_apple(ps, aid)
+            reachable.append(aid)
+        except PlanFailure:
+            pass
+    assert reachable, "the test scene must have a plannable apple"
+    aid = reachable[0]
+    apple = sc.apple(aid)
+    base = np.array(sc.station.base_m)
+    c = np.array(apple.centre_m)
+    toward = (c - base) * np.array([1, 1, 0])
+    toward /= np.linalg.norm(toward)
+    mid = c - toward * (apple.radius_m + 0.03)  # a bare 2 mm wire across the approach, 3 cm in front
+    side = np.cross(toward, [0, 0, 1.0])
+    wire = Wire("test_wire", tuple(mid - side), tuple(mid + side), 0.001)
+    sc2 = dataclasses.replace(sc, wires=[*sc.wires, wire])
+    clouds, apples = bench.oracle_perception(sc2)
+    ps2 = build_scene(bench.scene_config_for(sc2), clouds, apples)
+    judge = bench.GroundTruthJudge(sc2)
+    try:
+        res = _plan_apple(ps2, aid)
+    except PlanFailure as exc:
+        assert exc.error in (PlanError.GOAL_IN_COLLISION, PlanError.NO_IK, PlanError.NO_PATH)
+        return
+    for s in res.segments:  # reached around the wire: no ground-truth contact
+        assert judge.judge_trajectory(s.positions_rad, f"apple_{aid}").hard == []
+
+
+def test_bad_problems_raise_with_the_problem(world):
+    _, ps = world
+    cfg = PlannerConfig()
+    with pytest.raises(PlanFailure) as ei:
+        build_problem(PlanRequest("x", Q_START, "apple", apple_id=99999), ps, cfg)
+    assert ei.value.error is PlanError.INVALID_REQUEST and ei.value.problem is not None
+    with pytest.raises(PlanFailure) as ei:
+        build_problem(PlanRequest("x", Q_START, "joints", joints_rad=np.zeros(6), planner="Nope"), ps, cfg)
+    assert "unknown planner" in ei.value.message
+    planner = Planner(ps, cfg)
+    bad_start = np.array([0.0, 2.6, -2.6, 0.0, 0.0, 0.0])  # folded into itself / the platform
+    with pytest.raises(PlanFailure) as ei:
+        planner.solve(build_problem(PlanRequest("x", bad_start, "joints", joints_rad=Q_START), ps, cfg))
+    assert ei.value.error is PlanError.START_IN_COLLISION

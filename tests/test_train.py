@@ -1,0 +1,124 @@
+"""Training: targets, augmentation consistency, a tiny run that learns and writes its outputs, HPO."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from pomona.common.messages import PixelClass
+from pomona.services.perception.augment import (
+    NO_AUGMENT,
+    AugmentConfig,
+    Augmenter,
+    copy_paste,
+    mixup,
+    mosaic,
+)
+from pomona.services.perception.infer import Segmenter
+from pomona.services.perception.model import OFFSET_SCALE_PX
+from pomona.services.perception.toy_scenes import toy_sample
+from pomona.services.perception.train import TrainConfig, make_targets, train
+
+# class colours that survive the image warp: a pixel's colour tells its class
+PALETTE = np.array([(0, 200, 0), (250, 0, 0), (120, 60, 0), (255, 255, 255), (0, 0, 250)], np.uint8)
+
+
+def _coded(seed: int):
+    s = toy_sample(seed, 96, 128)
+    return PALETTE[s.class_map], s.class_map, s.instance_map
+
+
+def _class_of_colour(rgb: np.ndarray) -> np.ndarray:
+    d = ((rgb[:, :, None, :].astype(int) - PALETTE[None, None].astype(int)) ** 2).sum(-1)
+    return d.argmin(-1)
+
+
+def test_make_targets_peak_at_centroid_and_offsets_point_there():
+    inst = np.full((64, 64), -1, np.int32)
+    yy, xx = np.mgrid[0:64, 0:64]
+    inst[(yy - 20) ** 2 + (xx - 30) ** 2 <= 100] = 0
+    heat, off, w = make_targets(inst)
+    assert heat.shape == (16, 16) and off.shape == (2, 16, 16)
+    iy, ix = np.unravel_index(heat.argmax(), heat.shape)
+    assert (iy, ix) == (20 // 4, 30 // 4) and heat.max() == 1.0
+    cy, cx = np.nonzero(w)
+    vote_y = (cy + 0.5) * 4 - 0.5 + off[0, cy, cx] * OFFSET_SCALE_PX
+    vote_x = (cx + 0.5) * 4 - 0.5 + off[1, cy, cx] * OFFSET_SCALE_PX
+    np.testing.assert_allclose(vote_y, 20.0, atol=1e-4)
+    np.testing.assert_allclose(vote_x, 30.0, atol=1e-4)
+
+
+@pytest.mark.parametrize("cfg", [
+    AugmentConfig(hsv_h=0, hsv_s=0, hsv_v=0, mosaic=0, mixup=0, copy_paste=0, degrees=30, shear=10, perspective=0.001),
+    AugmentConfig(hsv_h=0, hsv_s=0, hsv_v=0, mosaic=1.0, mixup=0, copy_paste=1.0, fliplr=0.5, flipud=0.5),
+])
+def test_geometric_augmentations_keep_labels_aligned(cfg):
+    aug = Augmenter(cfg, (80, 112), seed=3)
+    others = iter(range(100, 200))
+    for k in range(6):
+        rgb, cls, inst = aug(_coded(k), lambda: _coded(next(others)))
+        assert rgb.shape == (80, 112, 3) and cls.shape == (80, 112) and inst.shape == (80, 112)
+        agree = (_class_of_colour(rgb) == cls).mean()
+        assert agree > 0.97, agree  # only interpolated edge pixels may disagree
+        assert (cls[inst >= 0] == PixelClass.APPLE).all()
+
+
+def test_mixup_mosaic_copy_paste_labels():
+    rng = np.random.default_rng(0)
+    a, b = _coded(1), _coded(2)
+    rgb, cls, inst = mixup(a, b, rng)
+    fg_b = np.isin(b[1], [1, 2, 3]) & np.isin(a[1], [0, 4])
+    assert (cls[fg_b] == b[1][fg_b]).all()
+    assert (cls[~fg_b] == a[1][~fg_b]).all()
+    rgb, cls, inst = mosaic([a, b, a, b], (96, 128), rng)
+    assert (_class_of_colour(rgb) == cls).all()
+    n_before = a[2].max() + 1
+    rgb, cls, inst = copy_paste(a, b, rng)
+    assert inst.max() + 1 > n_before
+    assert (_class_of_colour(rgb) == cls).mean() > 0.99
+
+
+def test_tiny_training_run_learns_and_writes_outputs(tmp_path):
+    samples = [toy_sample(i, 96, 128) for i in range(6)]
+    cfg = TrainConfig(epochs=3, steps_per_epoch=12, batch=4, crop_hw=(96, 128), lr=5e-3, warmup_steps=3,
+                      augment=NO_AUGMENT, threads=2, seed=0)
+    result = train(samples, samples[:2], tmp_path, cfg, progress=False)
+    hist = result["history"]
+    assert len(hist) == 3
+    assert hist[-1]["train"]["loss"] < 0.8 * hist[0]["train"]["loss"]
+    assert hist[-1]["train"]["ce"] < hist[0]["train"]["ce"]
+    for name in ("best.pt", "last.pt", "training.png", "history.json"):
+        assert (tmp_path / name).is_file()
+    assert (tmp_path / "training.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    saved = json.loads((tmp_path / "history.json").read_text())
+    assert saved["best"]["epoch"] in (1, 2, 3)
+    seg = Segmenter(tmp_path / "best.pt")  # the checkpoint loads in the inference API
+    assert seg.infer(samples[0].rgb).class_map.shape == (96, 128)
+
+
+def test_sgd_optimizer_runs(tmp_path):
+    samples = [toy_sample(i, 64, 96) for i in range(2)]
+    cfg = TrainConfig(epochs=1, steps_per_epoch=2, batch=2, crop_hw=(64, 96), optimizer="sgd", lr=0.05,
+                      augment=NO_AUGMENT)
+    assert train(samples, samples, tmp_path, cfg, progress=False)["history"][0]["step"] == 2
+    with pytest.raises(ValueError, match="optimizer"):
+        train(samples, samples, tmp_path, dataclasses.replace(cfg, optimizer="lbfgs"), progress=False)
+
+
+@pytest.mark.slow
+def test_hpo_runs_trials_into_sqlite(tmp_path):
+    pytest.importorskip("optuna")
+    from pomona.services.perception.hpo import run_study
+
+    samples = [toy_sample(i, 64, 96) for i in range(3)]
+    base = TrainConfig(epochs=1, steps_per_epoch=2, batch=2, crop_hw=(64, 96))
+    best = run_study(samples, samples[:1], tmp_path, base, n_trials=2, progress=False)
+    assert (tmp_path / "optuna.db").is_file() and (tmp_path / "best_trial.json").is_file()
+    assert best["params"]["optimizer"] in ("sgd", "adamw") and 0.0 <= best["value"] <= 1.0
+    import optuna
+
+    study = optuna.load_study(study_name="pomona-seg", storage=f"sqlite:///{tmp_path / 'optuna.db'}")
+    assert len(study.trials) == 2
