@@ -54,7 +54,10 @@ services:
 
   planner:
     <<: *pomona
-    command: ["pomona", "planner", "--robot-id", "orchard1"]
+    # The station of the twin's scene (seed 1), as `pomona up` passes it (pomona/launch.py: station_flags);
+    # tests/test_compose.py checks these numbers against the scene. On the real robot, measure them.
+    command: ["pomona", "planner", "--robot-id", "orchard1",
+              "--base-xyz", "0.0", "0.0", "0.75", "--base-yaw", "1.570796", "--box-xyz", "0.0", "-0.36", "0.76"]
 
   arm:
     <<: *pomona
@@ -63,4 +66,5 @@ services:
   orchestrator:
     <<: *pomona
     volumes: ["./runs:/app/runs"]
-    command: ["pomona", "orchestrator", "--robot-id", "orchard1", "--records", "/app/runs/attempts.jsonl"]
+    command: ["pomona", "orchestrator", "--robot-id", "orchard1", "--records", "/app/runs/attempts.jsonl", "--judge",
+              "--home-joints", "1.401,1.19,2.279,-0.16,1.303,2.335", "--base-xyz", "0.0,0.0,0.75"]

@@ -91,7 +91,7 @@ def run(n: int, seed: int, baseline: bool = True) -> dict:
         for warm in (False, True):
             ms, ok, seeds, iters = [], [], [], []
             for k, T in enumerate(tqdm(targets, desc=f"ik {mode} {'warm' if warm else 'cold'}", leave=False)):
-                problem = IkProblem(T, mode=mode)  # type: ignore[arg-type]
+                problem = IkProblem(T, mode=mode)
                 t0 = time.perf_counter()
                 res = solver.solve(problem, seeds=[home] if warm else (), rng=seed * 100003 + k)
                 ms.append((time.perf_counter() - t0) * 1e3)

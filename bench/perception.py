@@ -238,11 +238,11 @@ def plot_errors(report: dict[str, Any], path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for ax, kind, label in ((axes[0], "centre", "centre error (mm)"), (axes[1], "radius", "radius error (mm)")):
         for m in ap.METHODS:
-            v = np.sort([e[f"{m}_{kind}_mm"] for e in errs])
+            v = np.sort(np.maximum([e[f"{m}_{kind}_mm"] for e in errs], 0.01))  # log axis: floor at 0.01 mm
             if v.size:
                 ax.plot(v, np.arange(1, v.size + 1) / v.size, label=m)
         ax.axvline(5.0 if kind == "centre" else 3.0, color="grey", ls="--", lw=0.8, label="target")
-        ax.set_xscale("symlog", linthresh=1.0)
+        ax.set_xscale("log")
         ax.set_xlabel(label)
         ax.set_ylabel("fraction of apples")
         ax.grid(alpha=0.3)

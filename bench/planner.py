@@ -29,7 +29,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
 from pomona.common import frames
 from pomona.common import robot as robot_lib
 from pomona.common.messages import AppleDetection, AppleList, LabeledPointCloud, PixelClass, PlanRequest
@@ -254,16 +253,16 @@ def _configs():
 
 
 def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, progress: bool = True) -> dict:
-    from tqdm import tqdm
-
     from pomona.services.planner import timing
     from pomona.services.planner.core import PlanFailure, Planner, build_problem
     from pomona.services.planner.scene import build_scene
     from pomona.sim.generate import START_JOINTS_RAD, generate_scene
+    from tqdm import tqdm
 
     q_start = np.array(START_JOINTS_RAD)
     per: dict[str, list[dict]] = {k: [] for k in _configs()}
     scene_ms = []
+    prepare_ms: dict[str, list[float]] = {}
     for seed in tqdm(seeds, desc="scenes", disable=not progress):
         sc = generate_scene(seed)
         clouds, apples = oracle_perception(sc)
@@ -275,12 +274,13 @@ def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, 
         reach = {}
         for name, cfg in _configs().items():
             planner = Planner(pscene, cfg)
+            prepare_ms.setdefault(name, []).append(planner.prepare())
             for aid in ids:
                 if aid not in reach and judge is not None:
                     reach[aid] = gt_reachable(judge, planner, aid, q_start)
                 rec = {"seed": seed, "apple_id": aid, "reachable": bool(reach.get(aid, True))}
                 req = PlanRequest(f"{seed}-{aid}", q_start, "apple", apple_id=aid, timeout_s=1.0)
-                n0 = planner.n_checks
+                n0, c0 = planner.n_checks, planner.check_time_s
                 t1 = time.perf_counter()
                 try:
                     res = planner.solve(build_problem(req, pscene, cfg))
@@ -303,6 +303,7 @@ def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, 
                 rec["plan_ms"] = dt * 1e3
                 rec["apple_plan_ms"] = t_apple
                 rec["checks"] = planner.n_checks - n0
+                rec["check_s"] = planner.check_time_s - c0
                 if segs:
                     rec["trajectory_s"] = float(sum(s.duration_s for s in segs))
                     lb = sum(timing.lower_bound_s(s.positions_rad[0], s.positions_rad[-1], req.speed_scale)
@@ -319,7 +320,7 @@ def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, 
                         rec["gt_hard"] = sorted(hard)
                         rec["gt_soft"] = sorted(soft)
                 per[name].append(rec)
-    return {"per_query": per, "scene_build_ms": scene_ms}
+    return {"per_query": per, "scene_build_ms": scene_ms, "prepare_ms": prepare_ms}
 
 
 def summarise(recs: list[dict]) -> dict:
@@ -334,7 +335,10 @@ def summarise(recs: list[dict]) -> dict:
         "success_rate_reachable": (sum(r["ok"] for r in reach) / len(reach)) if reach else None,
         "success_rate_all": len(ok) / len(recs) if recs else None,
         "reachable": len(reach),
-        "checks_per_s": checks / (t.sum() / 1e3) if t.sum() > 0 else None,
+        "checks_per_s": checks / cs if (cs := sum(r["check_s"] for r in recs)) > 0 else None,
+        "checks_share_of_plan_time": (sum(r["check_s"] for r in recs) / (t.sum() / 1e3)) if t.sum() > 0 else None,
+        "plan_ms_success": {"median": float(np.median(ts)), "p95": float(np.percentile(ts, 95))}
+        if (ts := [r["plan_ms"] for r in ok]) else None,
         "trajectory_s": {"mean": float(np.mean([r["trajectory_s"] for r in ok])) if ok else None},
         "lower_bound_ratio": {"mean": float(np.mean([r["trajectory_s"] / r["lower_bound_s"] for r in ok]))
                               if ok else None},
@@ -360,6 +364,7 @@ def main(argv: list[str]) -> int:
     out = {"planner": summarise(raw["per_query"]["planner"]),
            "baseline": summarise(raw["per_query"]["baseline"]),
            "scene_build_ms": {"median": float(np.median(raw["scene_build_ms"]))},
+           "scene_prepare_ms": {k: float(np.median(v)) for k, v in raw["prepare_ms"].items()},
            "seeds": seeds, "machine": f"{platform.node()} {platform.processor() or platform.machine()} "
                                       f"{os.cpu_count()} cpus", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     out.update({k: out["planner"][k] for k in ("plan_ms", "success_rate_reachable", "checks_per_s", "trajectory_s",

@@ -127,6 +127,7 @@ M = TypeVar("M", bound=Message)
 SCHEMAS: dict[str, type[Message]] = {}
 
 
+@typing.dataclass_transform(eq_default=False)
 def register(cls: type[M]) -> type[M]:
     """Class decorator: make ``cls`` a dataclass and register it by its ``SCHEMA`` name."""
     if not cls.SCHEMA:
@@ -144,7 +145,8 @@ def _encode_array(arr: np.ndarray, spec: ArraySpec | None, compress_images: bool
     arr = np.ascontiguousarray(arr)
     if arr.dtype.byteorder == ">":
         arr = arr.astype(arr.dtype.newbyteorder("<"))
-    if compress_images and spec is not None and arr.ndim in (2, 3):
+    if (compress_images and spec is not None and arr.ndim in (2, 3) and arr.size > 0
+            and max(arr.shape[:2]) <= _MAX_IMAGE_SIDE):
         import cv2
 
         if arr.dtype == np.uint8 and arr.ndim == 3 and arr.shape[2] == 3:
@@ -156,6 +158,38 @@ def _encode_array(arr: np.ndarray, spec: ArraySpec | None, compress_images: bool
             if ok:
                 return {"dtype": arr.dtype.str, "shape": list(arr.shape), "enc": "png", "data": buf.tobytes()}
     return {"dtype": arr.dtype.str, "shape": list(arr.shape), "data": arr.tobytes()}
+
+
+_MAX_IMAGE_SIDE = 65500  # JPEG's limit; larger (or empty) images travel raw
+
+
+def _image_header_size(enc: str, data: bytes) -> tuple[int, int] | None:
+    """(height, width) from a PNG IHDR or a JPEG SOFn header, or None if not found.
+
+    Read before decoding, so a small payload cannot make OpenCV allocate a huge image.
+    """
+    if enc == "png":
+        if len(data) >= 24 and data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
+            return int.from_bytes(data[20:24], "big"), int.from_bytes(data[16:20], "big")
+        return None
+    i = 2 if data[:2] == b"\xff\xd8" else len(data)
+    while i + 9 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if 0xD0 <= marker <= 0xD9 or marker == 0x01:  # markers without a length
+            i += 2
+            continue
+        length = int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            return int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big")
+        if length < 2:
+            return None
+        i += 2 + length
+    return None
 
 
 def _to_wire(value: Any, spec: ArraySpec | None, compress_images: bool) -> Any:
@@ -206,10 +240,9 @@ def _decode_array(raw: Any, spec: ArraySpec, path: str) -> np.ndarray:
     if not isinstance(shape, list) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0
                                               for s in shape):
         raise MessageError(f"{path}.shape", "a list of non-negative ints", repr(shape)[:60])
-    if spec.shape is not None:
-        if len(shape) != len(spec.shape) or any(w is not None and w != s for w, s in zip(spec.shape, shape,
-                                                                                        strict=True)):
-            raise MessageError(f"{path}.shape", spec.describe(), str(tuple(shape)))
+    if spec.shape is not None and (len(shape) != len(spec.shape) or any(
+            w is not None and w != s for w, s in zip(spec.shape, shape, strict=True))):
+        raise MessageError(f"{path}.shape", spec.describe(), str(tuple(shape)))
     n = math.prod(shape)
     if n > spec.max_elements:
         raise MessageError(f"{path}.shape", f"at most {spec.max_elements} elements", str(n))
@@ -225,8 +258,15 @@ def _decode_array(raw: Any, spec: ArraySpec, path: str) -> np.ndarray:
     elif enc in ("jpeg", "png"):
         import cv2
 
+        header = _image_header_size(enc, data)
+        if header is None or list(header) != list(shape[:2]):
+            raise MessageError(f"{path}.data", f"a {enc} image of size {tuple(shape[:2])}",
+                               "no readable header" if header is None else f"header says {header}")
         buf = np.frombuffer(data, dtype=np.uint8)
-        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
+        try:
+            img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+        except cv2.error:
+            img = None
         if img is None:
             raise MessageError(f"{path}.data", f"a valid {enc} image", "undecodable bytes")
         if enc == "jpeg" and img.ndim == 3:

@@ -14,14 +14,18 @@ rotation vector of the smallest rotation taking the current z axis onto the targ
 ``"approach"`` mode (its two components normal to z). The Jacobian is :meth:`Gen3Lite.jacobian`'s
 (LOCAL_WORLD_ALIGNED), so each iteration is one pinocchio call plus a 6x6 solve.
 
-Build the problem (:class:`IkProblem`), then solve it (:class:`IkSolver.solve` or
-:func:`solve_ik`); a failed :class:`IkResult` carries the problem, the best q found and the reason.
+Build the problem (:class:`IkProblem`), then solve it (:meth:`IkSolver.solve`, optionally with an
+``accept`` filter such as a collision check, :meth:`IkSolver.solve_all` for distinct branches, or
+:func:`solve_ik`); a failed :class:`IkResult` carries the problem, the best q found and the reason
+(:meth:`IkResult.raise_if_failed` raises :class:`IkFailedError` with both).
+
+Measured with ``pomona bench ik`` (docs/BENCHMARKS.md): median 0.6–2.6 ms per solve on the 2-core VM.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -101,7 +105,8 @@ class IkProblem:
 class IkResult:
     """The outcome. ``q`` is the solution, or on failure the best configuration found.
     ``reason``: ``""`` on success, ``"out_of_reach"`` (the target lies beyond the arm's reach,
-    no iteration run) or ``"not_converged"`` (no seed met the tolerances)."""
+    no iteration run), ``"not_converged"`` (no seed met the tolerances) or ``"rejected"``
+    (solutions converged but ``accept`` refused every one)."""
 
     success: bool
     q: np.ndarray
@@ -131,6 +136,13 @@ class IkFailedError(RuntimeError):
             f"IK failed ({result.reason}) for {p.frame} at {np.round(p.T_base_target[:3, 3], 4).tolist()} "
             f"(mode {p.mode}): best error {result.position_error_m:.3g} m / {result.rotation_error_rad:.3g} rad "
             f"after {result.seeds_tried} seeds, {result.iterations} iterations")
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for 3-vectors (np.cross costs tens of microseconds on such small inputs)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
 
 
 @dataclass
@@ -175,13 +187,13 @@ class IkSolver:
         e_p = Tt[:3, 3] - p
         if problem.mode == "pose":
             e_r = pin.log3(Tt[:3, :3] @ R.T)
-            err = np.concatenate([e_p, e_r])
+            err = np.concatenate((e_p, e_r))
             J = J6
-            rot_err = float(np.linalg.norm(e_r))
+            rot_err = math.sqrt(float(e_r @ e_r))
         else:
             z, zt = R[:, 2], Tt[:3, 2]
-            c = np.cross(z, zt)
-            s = float(np.linalg.norm(c))
+            c = _cross(z, zt)
+            s = math.sqrt(float(c @ c))
             angle = math.atan2(s, float(z @ zt))
             if s > 1e-12:
                 r = c / s * angle
@@ -190,40 +202,41 @@ class IkSolver:
             else:
                 r = np.zeros(3)
             P = R[:, :2].T  # omega components normal to the current z axis
-            err = np.concatenate([e_p, P @ r])
-            J = np.vstack([J6[:3], P @ J6[3:]])
+            err = np.concatenate((e_p, P @ r))
+            J = np.concatenate((J6[:3], P @ J6[3:]))
             rot_err = angle
-        return _Eval(q, err, J, float(np.linalg.norm(e_p)), rot_err)
+        return _Eval(q, err, J, math.sqrt(float(e_p @ e_p)), rot_err)
 
     def _converged(self, ev: _Eval, problem: IkProblem) -> bool:
         return ev.pos_err <= problem.position_tol_m and ev.rot_err <= problem.rotation_tol_rad
 
     def _solve_from(self, q0: np.ndarray, problem: IkProblem, fid: int, lo: np.ndarray, hi: np.ndarray
                     ) -> tuple[_Eval, int]:
-        ev = self._evaluate(np.clip(q0, lo, hi), problem, fid)
+        ev = self._evaluate(np.minimum(np.maximum(q0, lo), hi), problem, fid)
         lam = self.initial_damping
+        eye = np.eye(ev.err.shape[0])
+        lo_in, hi_in = lo + 1e-12, hi - 1e-12
         it = 0
         history = [ev.cost]
         while it < problem.max_iterations and not self._converged(ev, problem):
             it += 1
+            at_lo, at_hi = ev.q <= lo_in, ev.q >= hi_in
+            at_limit = bool(at_lo.any() or at_hi.any())
             # stalled against a joint limit (how most failing seeds end): give up this seed early
-            if (self.stall_window and it > self.stall_window
-                    and ev.cost > self.stall_ratio * history[-self.stall_window]
-                    and np.any((ev.q <= lo + 1e-12) | (ev.q >= hi - 1e-12))):
+            if (at_limit and self.stall_window and it > self.stall_window
+                    and ev.cost > self.stall_ratio * history[-self.stall_window]):
                 break
             J = ev.J
-            free = np.ones(6, dtype=bool)
-            for _ in range(2):  # joints at a limit that the step pushes further out are pinned
-                Jf = J * free
-                dq = Jf.T @ np.linalg.solve(Jf @ Jf.T + lam * np.eye(J.shape[0]), ev.err)
-                pinned = ((ev.q <= lo + 1e-12) & (dq < 0)) | ((ev.q >= hi - 1e-12) & (dq > 0))
-                if not np.any(pinned & free):
-                    break
-                free &= ~pinned
-            n = float(np.max(np.abs(dq)))
+            dq = J.T @ np.linalg.solve(J @ J.T + lam * eye, ev.err)
+            if at_limit:  # joints at a limit that the step pushes further out are pinned, and it is redone
+                pinned = (at_lo & (dq < 0)) | (at_hi & (dq > 0))
+                if pinned.any():
+                    Jf = J * ~pinned
+                    dq = Jf.T @ np.linalg.solve(Jf @ Jf.T + lam * eye, ev.err)
+            n = float(np.abs(dq).max())
             if n > self.max_step_rad:
                 dq *= self.max_step_rad / n
-            trial = self._evaluate(np.clip(ev.q + dq, lo, hi), problem, fid)
+            trial = self._evaluate(np.minimum(np.maximum(ev.q + dq, lo), hi), problem, fid)
             if trial.cost < ev.cost:
                 ev = trial
                 lam = max(lam * 0.3, 1e-9)
@@ -235,10 +248,8 @@ class IkSolver:
         return ev, it
 
     # ---------------------------------------------------------------- public
-    def solve(self, problem: IkProblem, seeds: Iterable[object] = (),
-              rng: np.random.Generator | int | None = 0) -> IkResult:
-        """Solve ``problem`` from ``seeds`` (tried first, in order), then from random configurations
-        drawn from ``rng`` (a Generator or a seed; default seed 0, so results are reproducible)."""
+    def _prepare(self, problem: IkProblem, seeds: Iterable[object]
+                 ) -> tuple[int, list[np.ndarray], np.ndarray, np.ndarray]:
         if not isinstance(problem, IkProblem):
             raise IkError(f"problem: expected an IkProblem, got {type(problem).__name__}")
         try:
@@ -248,33 +259,84 @@ class IkSolver:
             raise IkError(str(e)) from None
         lo = self.robot.lower_limits_rad + problem.limit_margin_rad
         hi = self.robot.upper_limits_rad - problem.limit_margin_rad
-        if problem.frame == TOOL_FRAME:
-            d = float(np.linalg.norm(problem.T_base_target[:3, 3] - _SHOULDER_CENTRE_M))
-            if d > _TOOL_REACH_BOUND_M:
-                q = np.clip(given[0] if given else np.zeros(6), lo, hi)
-                ev = self._evaluate(q, problem, fid)
-                return IkResult(False, q, ev.pos_err, ev.rot_err, 0, 0, problem, "out_of_reach")
+        return fid, given, lo, hi
+
+    def _out_of_reach(self, problem: IkProblem, fid: int, given: list[np.ndarray], lo: np.ndarray,
+                      hi: np.ndarray) -> IkResult | None:
+        if problem.frame != TOOL_FRAME:
+            return None
+        d = float(np.linalg.norm(problem.T_base_target[:3, 3] - _SHOULDER_CENTRE_M))
+        if d <= _TOOL_REACH_BOUND_M:
+            return None
+        q = np.clip(given[0] if given else np.zeros(6), lo, hi)
+        ev = self._evaluate(q, problem, fid)
+        return IkResult(False, q, ev.pos_err, ev.rot_err, 0, 0, problem, "out_of_reach")
+
+    def _runs(self, problem: IkProblem, fid: int, given: list[np.ndarray], lo: np.ndarray, hi: np.ndarray,
+              rng: np.random.Generator | int | None) -> Iterator[tuple[_Eval, int]]:
+        """(final evaluation, iterations) for each seed in turn: the given ones, then random ones."""
         gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        for k in range(max(problem.max_seeds, len(given))):
+            q0 = given[k] if k < len(given) else gen.uniform(lo, hi)
+            yield self._solve_from(q0, problem, fid, lo, hi)
+
+    def solve(self, problem: IkProblem, seeds: Iterable[object] = (),
+              rng: np.random.Generator | int | None = 0,
+              accept: Callable[[np.ndarray], bool] | None = None) -> IkResult:
+        """Solve ``problem`` from ``seeds`` (tried first, in order), then from random configurations
+        drawn from ``rng`` (a Generator or a seed; default seed 0, so results are reproducible).
+
+        ``accept`` (optional, e.g. a collision check) is asked about every converged q; a refused
+        one does not end the search. When solutions converged but none was accepted, the result
+        fails with reason ``"rejected"`` and carries the first of them.
+        """
+        fid, given, lo, hi = self._prepare(problem, seeds)
+        early = self._out_of_reach(problem, fid, given, lo, hi)
+        if early is not None:
+            return early
         best: _Eval | None = None
-        total_it = 0
-        n_seeds = max(problem.max_seeds, len(given))
-        tried = 0
-        while tried < n_seeds:
-            q0 = given[tried] if tried < len(given) else gen.uniform(lo, hi)
-            ev, it = self._solve_from(q0, problem, fid, lo, hi)
+        rejected: _Eval | None = None
+        total_it = tried = 0
+        for tried, (ev, it) in enumerate(self._runs(problem, fid, given, lo, hi, rng), start=1):
             total_it += it
-            tried += 1
             if self._converged(ev, problem):
-                return IkResult(True, ev.q.copy(), ev.pos_err, ev.rot_err, total_it, tried, problem, "",
-                                tried - 1)
-            if best is None or ev.cost < best.cost:
+                if accept is None or accept(ev.q.copy()):
+                    return IkResult(True, ev.q.copy(), ev.pos_err, ev.rot_err, total_it, tried, problem, "",
+                                    tried - 1)
+                rejected = rejected or ev
+            elif best is None or ev.cost < best.cost:
                 best = ev
-        assert best is not None  # n_seeds >= 1
-        return IkResult(False, best.q.copy(), best.pos_err, best.rot_err, total_it, tried, problem,
-                        "not_converged")
+        out = rejected or best
+        if out is None:  # unreachable: max_seeds >= 1 is validated
+            raise IkError("no seed was tried")
+        return IkResult(False, out.q.copy(), out.pos_err, out.rot_err, total_it, tried, problem,
+                        "rejected" if rejected is not None else "not_converged")
+
+    def solve_all(self, problem: IkProblem, seeds: Iterable[object] = (),
+                  rng: np.random.Generator | int | None = 0, max_solutions: int = 8,
+                  min_separation_rad: float = 0.1) -> list[IkResult]:
+        """Distinct solutions (max joint difference > ``min_separation_rad`` from each other), from
+        all ``problem.max_seeds`` seeds, at most ``max_solutions``, in the order found (so a solution
+        from the first given seed comes first). Empty when none converged; for choosing among IK
+        branches (say, the first one that is collision-free and closest to the current joints)."""
+        fid, given, lo, hi = self._prepare(problem, seeds)
+        if self._out_of_reach(problem, fid, given, lo, hi) is not None:
+            return []
+        out: list[IkResult] = []
+        total_it = 0
+        for tried, (ev, it) in enumerate(self._runs(problem, fid, given, lo, hi, rng), start=1):
+            total_it += it
+            if self._converged(ev, problem) and all(
+                    float(np.max(np.abs(ev.q - r.q))) > min_separation_rad for r in out):
+                out.append(IkResult(True, ev.q.copy(), ev.pos_err, ev.rot_err, total_it, tried, problem, "",
+                                    tried - 1))
+                if len(out) >= max_solutions:
+                    break
+        return out
 
 
 def solve_ik(problem: IkProblem, robot: Gen3Lite | None = None, seeds: Iterable[object] = (),
-             rng: np.random.Generator | int | None = 0) -> IkResult:
+             rng: np.random.Generator | int | None = 0,
+             accept: Callable[[np.ndarray], bool] | None = None) -> IkResult:
     """One-shot :meth:`IkSolver.solve` (builds a solver; keep an :class:`IkSolver` for repeated calls)."""
-    return IkSolver(robot).solve(problem, seeds, rng)
+    return IkSolver(robot).solve(problem, seeds, rng, accept)

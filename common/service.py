@@ -22,7 +22,8 @@ at once with status 130 or 70.
 
 ``build`` may return anything with ``undeclare()`` or ``close()``, or a plain callable
 (called at shutdown). :class:`Periodic` runs a function at a fixed rate on its own thread
-(state publishers at 50-100 Hz) and stops when the service does.
+(state publishers at 50-100 Hz) and stops when the service does; if one of them fails, the
+service stops and exits with status 1.
 """
 
 from __future__ import annotations
@@ -216,7 +217,7 @@ def run_service(name: str, build: Build, argv: list[str] | None = None, *,
     session = open_session(transport_config_from_args(args))
     ctx = ServiceContext(name, ks, session, args)
 
-    previous: dict[int, Any] = {}
+    previous: dict[signal.Signals, Any] = {}
     if threading.current_thread() is threading.main_thread():
         def _on_signal(signum: int, _frame: FrameType | None) -> None:
             if ctx.stop_event.is_set():  # second signal: do not wait any longer
@@ -235,8 +236,10 @@ def run_service(name: str, build: Build, argv: list[str] | None = None, *,
         log.info("%s up on %s", name, health_key)
         if ready is not None:
             ready(ctx)
-        while not ctx.stop_event.wait(0.5):
-            pass
+        while not ctx.stop_event.wait(0.2):
+            if any(isinstance(r, Periodic) and r.error is not None for r in resources):
+                log.error("%s: a periodic task failed; stopping", name)
+                break
     finally:
         watchdog = threading.Timer(exit_timeout_s, _force_exit, args=(name, exit_timeout_s))
         watchdog.daemon = True
@@ -244,8 +247,8 @@ def run_service(name: str, build: Build, argv: list[str] | None = None, *,
         errors = release(list(resources) + ([token] if token is not None else []))  # token goes first
         session.close()
         watchdog.cancel()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
     for exc in errors:
         log.error("%s: releasing a resource failed: %r", name, exc)
     return 1 if errors else 0

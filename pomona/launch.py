@@ -62,9 +62,30 @@ class StackConfig:
             raise ValueError("time_factor must be >= 0")
 
 
+def station_flags(cfg: StackConfig) -> dict[str, tuple[str, ...]]:
+    """In sim, the scene's station (base pose, box, start pose) as flags for the planner and the
+    orchestrator, so a hand-written scene with its own station is planned for correctly."""
+    if cfg.hardware:
+        return {}
+    from pomona.sim import scene as sim_scene
+
+    if cfg.scene_file:
+        st = sim_scene.load_scene(cfg.scene_file).station
+    else:
+        from pomona.sim.generate import generate_scene
+
+        st = generate_scene(cfg.seed if cfg.seed is not None else 1).station
+    bx, by, bz = (f"{v:.6f}" for v in st.base_m)
+    box = tuple(f"{v:.6f}" for v in st.box.centre_m)
+    home = ",".join(f"{v:.6f}" for v in st.start_joints_rad)
+    return {"planner": ("--base-xyz", bx, by, bz, "--base-yaw", f"{st.base_yaw_rad:.6f}", "--box-xyz", *box),
+            "orchestrator": ("--home-joints", home, "--base-xyz", f"{bx},{by},{bz}")}
+
+
 def plan_services(cfg: StackConfig) -> list[ServiceSpec]:
-    """The processes of one robot, in start order (a pure function of the config)."""
+    """The processes of one robot, in start order (a function of the config and, in sim, the scene)."""
     rid = ("--robot-id", cfg.robot_id)
+    station = station_flags(cfg)
     specs: list[ServiceSpec] = []
     if not cfg.hardware:
         scene = ("--scene", cfg.scene_file) if cfg.scene_file else ("--seed", str(cfg.seed if cfg.seed is not None else 1))
@@ -80,7 +101,7 @@ def plan_services(cfg: StackConfig) -> list[ServiceSpec]:
         if not cfg.hardware and "--judge" not in orch:
             orch = (*orch, "--judge")
         specs.append(ServiceSpec("orchestrator", orch))
-    return [ServiceSpec(s.name, s.args + cfg.extra.get(s.name, ())) for s in specs]
+    return [ServiceSpec(s.name, s.args + station.get(s.name, ()) + cfg.extra.get(s.name, ())) for s in specs]
 
 
 class Stack:
@@ -136,7 +157,7 @@ class Stack:
                            else f"[{name}] {line.rstrip()}")
 
     def _on_health(self, service: str, up: bool) -> None:
-        if service in self.procs or service in SERVICE_ORDER:
+        if self.cfg.echo and (service in self.procs or service in SERVICE_ORDER):
             self.print(f"[up] {service} {'UP' if up else 'DOWN'}   up now: {', '.join(self.up())}")
 
     def up(self) -> list[str]:

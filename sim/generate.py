@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from pomona.common import frames
 
 from .scene import (
@@ -31,18 +30,18 @@ from .scene import (
     Wire,
 )
 
-BASE_HEIGHT_M = 0.60
+BASE_HEIGHT_M = 0.75
 # The fixed start pose (thesis section 5.4): the camera at base + (0, 0.40, 0.35) m in world,
 # looking along +y and 40 degrees up into the canopy, image x along world +x. Found by IK on
 # the twin's model with the largest margin to the joint limits (0.73 rad); see docs/SCENES.md.
-START_JOINTS_RAD = (0.209, -0.833, 1.831, -1.407, 1.799, -1.669)
+START_JOINTS_RAD = (1.401, 1.19, 2.279, -0.16, 1.303, 2.335)
 START_CAMERA_OFFSET_M = (0.0, 0.40, 0.35)
 START_CAMERA_TILT_RAD = math.radians(40.0)
-ROW_Y_RANGE_M = (0.62, 0.72)
+ROW_Y_RANGE_M = (0.55, 0.62)
 CANOPY_HALF_DEPTH_M = 0.25
-APPLE_X_SD_M = 0.45
-APPLE_Z_MEAN_M = 1.15
-APPLE_Z_SD_M = 0.35
+APPLE_X_SD_M = 0.30
+APPLE_Z_MEAN_M = 1.2
+APPLE_Z_SD_M = 0.30
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -104,7 +103,7 @@ class _Builder:
             p = q
 
     def leaves_on_twigs(self, density_per_m: float) -> None:
-        for p0, p1, _rad, seg_name in self.twigs:
+        for p0, p1, _rad, _seg in self.twigs:
             length = float(np.linalg.norm(p1 - p0))
             n = int(self.rng.poisson(density_per_m * length))
             axis = _unit(p1 - p0)
@@ -182,10 +181,7 @@ def generate_scene(seed: int, *, n_apples: tuple[int, int] = (20, 34), leaf_dens
         for a in apples:
             if np.linalg.norm(np.asarray(a.centre_m) - c) < a.radius_m + r - 1e-4:
                 return False
-        for p0, p1, sr in segs:
-            if _seg_point_dist(p0, p1, c) < r + sr + 0.004:
-                return False
-        return True
+        return all(_seg_point_dist(p0, p1, c) >= r + sr + 0.004 for p0, p1, sr in segs)
 
     def make_apple(c: np.ndarray, r: float, stem: np.ndarray, colour: str) -> Apple:
         base = np.array(APPLE_COLOURS[colour][:3])
@@ -201,7 +197,7 @@ def generate_scene(seed: int, *, n_apples: tuple[int, int] = (20, 34), leaf_dens
             continue
         attach = p0 + b.r(0, 1) * (p1 - p0)
         # most apples in front of the robot, at the height of its workspace; fewer elsewhere
-        if rng.random() > 0.15 + 0.85 * math.exp(-0.5 * (attach[0] / APPLE_X_SD_M) ** 2
+        if rng.random() > 0.05 + 0.95 * math.exp(-0.5 * (attach[0] / APPLE_X_SD_M) ** 2
                                                  - 0.5 * ((attach[2] - APPLE_Z_MEAN_M) / APPLE_Z_SD_M) ** 2):
             continue
         r = b.r(0.03, 0.05)

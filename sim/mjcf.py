@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-
 from pomona.common import frames
 from pomona.common import robot_description as rd
 from pomona.common.messages import PixelClass

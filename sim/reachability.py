@@ -19,7 +19,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
 from pomona.common import frames
 from pomona.common import robot_description as rd
 from pomona.common.ik import IkProblem, IkSolver
@@ -41,7 +40,8 @@ class Reach:
     approach_world: np.ndarray | None = None
 
 
-def approach_directions(tool_start_world: np.ndarray, apple_world: np.ndarray) -> list[np.ndarray]:
+def approach_directions(tool_start_world: np.ndarray, apple_world: np.ndarray,
+                        shoulder_world: np.ndarray | None = None) -> list[np.ndarray]:
     d0 = apple_world - tool_start_world
     d0 = d0 / np.linalg.norm(d0)
     horiz = np.cross(d0, [0.0, 0.0, 1.0])
@@ -53,6 +53,12 @@ def approach_directions(tool_start_world: np.ndarray, apple_world: np.ndarray) -
     for axis in (horiz, up):
         for s in (1.0, -1.0):
             out.append(frames.axis_angle_to_matrix(axis, s * TILT_RAD) @ d0)
+    if shoulder_world is not None:  # radially out from the shoulder, and that direction levelled
+        r = apple_world - shoulder_world
+        out.append(r / np.linalg.norm(r))
+        r[2] = 0.0
+        if np.linalg.norm(r) > 1e-6:
+            out.append(r / np.linalg.norm(r))
     return out
 
 
@@ -60,11 +66,13 @@ class ReachabilityChecker:
     def __init__(self, world: World, solver: IkSolver | None = None) -> None:
         self.world = world
         self.solver = solver or IkSolver(Gen3Lite())
-        self.T_world_base = world.T_world_base()
+        self.T_world_base = world.world_from_base()
         self.T_base_world = frames.invert(self.T_world_base)
         self.q_start = np.asarray(world.scene.station.start_joints_rad, float)
         robot = self.solver.robot
         self.tool_start_world = (self.T_world_base @ robot.fk(self.q_start))[:3, 3]
+        shoulder_b = np.array([0.0, 0.0, rd.ARM_JOINTS[0].xyz[2] + rd.ARM_JOINTS[1].xyz[2]])
+        self.shoulder_world = frames.transform_points(self.T_world_base, shoulder_b[None])[0]
         self.hard = world.built.geoms.hard
 
     def _ik(self, pos_world: np.ndarray, d_world: np.ndarray, seeds: list[np.ndarray]):
@@ -91,7 +99,7 @@ class ReachabilityChecker:
         w.set_gripper_width(rd.GRIPPER_OPEN_WIDTH_M)
         reason = "no_ik"
         try:
-            for d in approach_directions(self.tool_start_world, c):
+            for d in approach_directions(self.tool_start_world, c, self.shoulder_world):
                 g = self._ik(c, d, [self.q_start, np.asarray(rd.NAMED_POSES["home"])])
                 if not g.success:
                     continue

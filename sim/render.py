@@ -10,12 +10,12 @@ come from MuJoCo's segmentation render (geom ids) mapped through the model's
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 from mujoco.rendering.classic import gl_context  # picks the backend named by MUJOCO_GL
-
 from pomona.common.messages import CameraIntrinsics, PixelClass
 
 from .mjcf import BuiltModel
@@ -59,6 +59,7 @@ class CameraRenderer:
         extent = self.model.stat.extent
         self.znear_m = float(self.model.vis.map.znear * extent)
         self.zfar_m = float(self.model.vis.map.zfar * extent)
+        self.last_timings_ms: dict[str, float] = {}
 
     def close(self) -> None:
         if self._ctx is not None:
@@ -79,19 +80,28 @@ class CameraRenderer:
         return (d / (buf.astype(np.float64) + c)).astype(np.float32)
 
     def render(self, data: mujoco.MjData, *, labels: bool = True) -> RenderOutput:
+        """Colour and depth from one draw; labels (if asked) from a second. ``last_timings_ms`` has the parts."""
+        t0 = time.perf_counter()
         self._gl.make_current()
         self._update(data)
         rgb = np.empty((self.height, self.width, 3), np.uint8)
         depth = np.empty((self.height, self.width), np.float32)
+        t1 = time.perf_counter()
         mujoco.mjr_render(self._rect, self._scene, self._ctx)
-        mujoco.mjr_readPixels(rgb, depth, self._rect, self._ctx)
-        out = RenderOutput(np.ascontiguousarray(np.flipud(rgb)), np.ascontiguousarray(np.flipud(self._linear_depth(depth))))
+        mujoco.mjr_readPixels(rgb, None, self._rect, self._ctx)
+        color = np.ascontiguousarray(np.flipud(rgb))
+        t2 = time.perf_counter()
+        mujoco.mjr_readPixels(None, depth, self._rect, self._ctx)
+        out = RenderOutput(color, np.ascontiguousarray(np.flipud(self._linear_depth(depth))))
+        t3 = time.perf_counter()
+        self.last_timings_ms = {"scene_update": 1e3 * (t1 - t0), "rgb": 1e3 * (t2 - t1), "depth": 1e3 * (t3 - t2)}
         if labels:
             geom = self.render_geom_ids()
             table = self.built.geoms
             cls = np.where(geom >= 0, table.pixel_class[np.maximum(geom, 0)], PixelClass.BACKGROUND).astype(np.uint8)
             inst = np.where(geom >= 0, table.apple_id[np.maximum(geom, 0)], -1).astype(np.int32)
             out.class_id, out.instance_id, out.geom_id = cls, inst, geom
+            self.last_timings_ms["labels"] = 1e3 * (time.perf_counter() - t3)
         return out
 
     def render_geom_ids(self) -> np.ndarray:

@@ -356,9 +356,7 @@ def to_dict(scene: Scene) -> dict[str, Any]:
             return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
         if isinstance(v, (list, tuple)):
             return [conv(x) for x in v]
-        if isinstance(v, float):
-            return round(v, 6)
-        return v
+        return v  # floats are written exactly (shortest repr), so files round-trip
 
     out = {"format": FORMAT_NAME, "version": FORMAT_VERSION}
     out.update(conv(scene))

@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
-
 from pomona.common import frames
 from pomona.common import robot_description as rd
 from pomona.common.messages import Pose, SimApple, SimGroundTruth, SimState
@@ -97,7 +96,7 @@ class World:
         self.data.qpos[self.built.arm_qpos_adr] = q_rad
         mujoco.mj_kinematics(self.model, self.data)
         if self.grasped_apple_id is not None and self._T_gripper_apple is not None:
-            T = self.T_world_gripper() @ self._T_gripper_apple
+            T = self.world_from_gripper() @ self._T_gripper_apple
             self._set_apple_pos(self.grasped_apple_id, T[:3, 3])
             mujoco.mj_kinematics(self.model, self.data)
 
@@ -113,22 +112,22 @@ class World:
     def apple_centre(self, apple_id: int) -> np.ndarray:
         return self.data.mocap_pos[self.built.apple_mocap[apple_id]].copy()
 
-    def T_world_gripper(self) -> np.ndarray:
+    def world_from_gripper(self) -> np.ndarray:
         return frames.make_transform(self.data.xmat[self._gripper_body].reshape(3, 3), self.data.xpos[self._gripper_body])
 
-    def T_world_tool(self) -> np.ndarray:
+    def world_from_tool(self) -> np.ndarray:
         s = self.built.tool_site
         return frames.make_transform(self.data.site_xmat[s].reshape(3, 3), self.data.site_xpos[s])
 
-    def T_world_camera(self) -> np.ndarray:
+    def world_from_camera(self) -> np.ndarray:
         """T_world_camera_color_optical_frame (z forward, x right, y down)."""
         s = self._optical_site
         return frames.make_transform(frames.orthonormalize(self.data.site_xmat[s].reshape(3, 3)), self.data.site_xpos[s])
 
     def camera_pose_world(self) -> Pose:
-        return frames.matrix_to_pose(self.T_world_camera())
+        return frames.matrix_to_pose(self.world_from_camera())
 
-    def T_world_base(self) -> np.ndarray:
+    def world_from_base(self) -> np.ndarray:
         st = self.scene.station
         return frames.make_transform(frames.rot_z(st.base_yaw_rad), st.base_m)
 
@@ -143,9 +142,7 @@ class World:
             r1, r2 = self._robot_geom[g1], self._robot_geom[g2]
             if not (r1 or r2):
                 continue
-            if r1 and r2:
-                out.append(RawContact(g1, g2, float(c.dist)))
-            elif r1:
+            if r1:
                 out.append(RawContact(g1, g2, float(c.dist)))
             else:
                 out.append(RawContact(g2, g1, float(c.dist)))
@@ -165,7 +162,7 @@ class World:
         mujoco.mj_kinematics(self.model, self.data)
 
     def apple_in_gripper_frame(self, apple_id: int) -> np.ndarray:
-        return frames.transform_points(frames.invert(self.T_world_gripper()), self.apple_centre(apple_id)[None])[0]
+        return frames.transform_points(frames.invert(self.world_from_gripper()), self.apple_centre(apple_id)[None])[0]
 
     def graspable(self, apple_id: int, width_before_m: float, commanded_width_m: float) -> bool:
         st = self.apples[apple_id]
@@ -194,7 +191,7 @@ class World:
         aid = min(cands, key=lambda a: float(np.hypot(*self.apple_in_gripper_frame(a)[:2])))
         self.grasped_apple_id = aid
         self.apples[aid].picked = True
-        self._T_gripper_apple = frames.invert(self.T_world_gripper()) @ frames.make_transform(
+        self._T_gripper_apple = frames.invert(self.world_from_gripper()) @ frames.make_transform(
             None, self.apple_centre(aid))
         self.set_gripper_width(2 * self.apples[aid].radius_m)
         return GraspOutcome(True, f"grasped apple {aid}", self.gripper_width_m, aid)
@@ -267,12 +264,12 @@ class World:
                 trees[b.tree] = np.array(b.p0_m)
         names = self.built.geoms.name
         gid_of = {n: i for i, n in enumerate(names)}
-        seg_tree = {b.name: b.tree for b in self.scene.branches}
         bases = list(trees.items())
         out = []
         for tree, base in bases:
             gids = [gid_of[b.name] for b in self.scene.branches if b.tree == tree]
             out.append((base, gids, []))
+
         # leaves, petioles and apples go with the nearest trunk (in x)
         def nearest(p: np.ndarray) -> int:
             return int(np.argmin([abs(p[0] - base[0]) for _, base in bases])) if bases else -1
@@ -285,7 +282,6 @@ class World:
             if k >= 0:
                 out[k][1].append(gid_of[f"petiole_{a.apple_id}"])
                 out[k][2].append(a.apple_id)
-        del seg_tree
         self._tree_cache = [(b, np.array(g, int), aids) for b, g, aids in out]
         return self._tree_cache
 

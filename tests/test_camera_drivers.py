@@ -113,10 +113,23 @@ def sdk_recording(tmp_path_factory):
     return fixtures.write_sdk_recording(path, count=4, seed=3)
 
 
+def _read_to_end(drv):
+    """Every frame up to EndOfStream, less the black warm-up frames the fixture records first
+    (the SDK may drop the first frame of a stream, see fixtures.write_sdk_recording)."""
+    got = []
+    with pytest.raises(EndOfStream):
+        while True:
+            got.append(drv.read(2.0))
+    assert [f.seq for f in got] == list(range(len(got)))
+    warmups = [f for f in got if not f.color.any() and not f.depth.any()]
+    assert len(warmups) <= fixtures.WARMUP_FRAMES
+    return [f for f in got if f.color.any() or f.depth.any()]
+
+
 def _check_sdk_frames(frames_, rec, source):
-    assert len(frames_) == len(rec.depths)
+    assert len(frames_) == len(rec.depths), "every known frame must come back, in order"
     for k, f in enumerate(frames_):
-        assert f.source == source and f.seq == k
+        assert f.source == source
         assert f.color.shape == (480, 640, 3) and f.color.dtype == np.uint8
         assert f.depth.shape == (480, 640) and f.depth.dtype == np.uint16
         intr = f.intrinsics
@@ -139,10 +152,7 @@ def _check_sdk_frames(frames_, rec, source):
 
 def test_sdk_recording_through_replay_driver(sdk_recording):
     with ReplayDriver(sdk_recording.path, restamp=False) as drv:
-        got = []
-        with pytest.raises(EndOfStream):
-            while True:
-                got.append(drv.read(2.0))
+        got = _read_to_end(drv)
     _check_sdk_frames(got, sdk_recording, "replay")
     # restamp=False keeps the recording's own timestamps (ms -> ns)
     np.testing.assert_allclose([f.stamp_ns for f in got], [t * 1e6 for t in sdk_recording.timestamps_ms],
@@ -154,9 +164,7 @@ def test_sdk_recording_through_realsense_driver(sdk_recording):
     t0 = time.time_ns()
     with drv:
         assert drv._rs.device_serial == sdk_recording.serial
-        got = [drv.read(2.0) for _ in range(len(sdk_recording.depths))]
-        with pytest.raises(EndOfStream):
-            drv.read(2.0)
+        got = _read_to_end(drv)
     _check_sdk_frames(got, sdk_recording, "realsense")
     # a recorded hardware-clock stamp is not host time: frames are stamped on arrival
     assert all(f.stamp_ns > t0 for f in got)
@@ -168,7 +176,8 @@ def test_sdk_align_to_colour_with_different_depth_intrinsics(tmp_path):
     rec = fixtures.write_sdk_recording(tmp_path / "wide_depth.db3", count=2, depth_intrinsics=depth_intr,
                                        constant_depth_mm=1200)
     with ReplayDriver(rec.path) as drv:
-        frames_ = [drv.read(2.0) for _ in range(2)]
+        frames_ = _read_to_end(drv)
+    assert len(frames_) == 2
     for k, f in enumerate(frames_):
         # a fronto-parallel plane keeps its depth when reprojected from a wider depth camera
         # sharing the colour camera's optical centre; the wider depth FOV covers the colour image

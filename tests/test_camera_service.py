@@ -342,6 +342,64 @@ def test_realsense_service_on_a_recorded_device_publishes_and_captures(session, 
         sent = time.time_ns()
         frame = query(session, cam.ks.camera_capture, CaptureRequest(), RgbdFrame, 5.0)
         assert frame.stamp_ns > sent and frame.source == "realsense"
-        assert any(np.array_equal(frame.color, c) for c in rec.colors)
+        # one of the recorded frames (or one of the black warm-up frames the fixture records first)
+        assert any(np.array_equal(frame.color, c) for c in rec.colors) or not frame.color.any()
     finally:
         cam.stop()
+
+
+def test_camera_service_without_a_twin_answers_captures_with_a_timeout_error(session):
+    cam = CameraProcess(session, "--driver", "sim")
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(RemoteError, match="timeout: no frame captured after"):
+            query(session, cam.ks.camera_capture, CaptureRequest(timeout_s=0.5), RgbdFrame, 5.0)
+        assert time.monotonic() - t0 < 3.0
+    finally:
+        rc, out = cam.stop()
+    assert rc == 0, out
+    assert out.count("the twin did not answer") == 1, "the warning must not repeat in a tight loop"
+
+
+# --------------------------------------------------------------------------- with the real twin
+
+
+def test_camera_with_the_real_twin(session):
+    pytest.importorskip("pomona.sim.server")
+    robot_id = _robot_id()
+    ks = KeySpace(robot_id)
+    env = dict(os.environ)
+    env.setdefault("MUJOCO_GL", "osmesa")
+    watcher = LivenessWatcher(session, ks)
+    sim = subprocess.Popen([sys.executable, "-m", "pomona.cli", "sim", "--robot-id", robot_id, "--seed", "3",
+                            "--no-reachability"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                           text=True)
+    cam = None
+    try:
+        watcher.wait_for(["sim"], 120.0)
+        cam = CameraProcess(session, "--driver", "sim", "--rate", "5", robot_id=robot_id)
+        sent = time.time_ns()
+        frame = query(session, ks.camera_capture, CaptureRequest(timeout_s=30.0), RgbdFrame, 40.0)
+        assert frame.stamp_ns > sent
+        assert frame.source == "sim" and frame.color.shape == (480, 640, 3) and frame.depth.shape == (480, 640)
+        assert frame.camera_pose_world is not None and frame.intrinsics.fx > 0
+        assert (frame.depth > 0).mean() > 0.2, "the twin's depth image is mostly empty"
+        # a subscriber that knows only zenoh, msgpack and the key decodes the twin's frames
+        key = _camera_frame_key_from_docs(robot_id)
+        res = subprocess.run([sys.executable, "-c", SUBSCRIBER, key, "2"], capture_output=True, text=True,
+                             timeout=90, cwd="/")
+        assert res.returncode == 0, res.stderr
+        got = json.loads(res.stdout)
+        assert [g["source"] for g in got] == ["sim", "sim"] and got[0]["shape"] == [480, 640, 3]
+        assert got[0]["position_m"] is not None
+    finally:
+        if cam is not None:
+            rc, out = cam.stop()
+        sim.send_signal(signal.SIGTERM)
+        try:
+            sim.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+            sim.communicate()
+        watcher.undeclare()
+    assert rc == 0, out

@@ -186,12 +186,12 @@ def test_frame_from_z_axis_general_and_degenerate() -> None:
         assert np.dot(R[:, 0], hint) >= 0.0  # x is the hint's projection, not its opposite
         assert abs(np.dot(R[:, 1], hint)) < 1e-12  # the hint lies in the x-z plane
     # z parallel or anti-parallel to the hint (world z looking straight up or down)
-    for z, hint in (([0, 0, 1], [0, 0, 1]), ([0, 0, -2], [0, 0, 1]), ([1, 0, 0], [1, 0, 0]),
+    for z_d, hint_d in (([0, 0, 1], [0, 0, 1]), ([0, 0, -2], [0, 0, 1]), ([1, 0, 0], [1, 0, 0]),
                     ([0, 0, 1], [0, 0, 1 + 1e-9]), ([0, 0, 1], np.cross([0, 0, 1], [0, 0, 1])),
                     ([0, 0, -1], [0, 0, 0])):
-        R = fr.frame_from_z_axis(z, hint)
+        R = fr.frame_from_z_axis(z_d, hint_d)
         fr.as_rotation_matrix(R, tol=1e-12)
-        np.testing.assert_allclose(R[:, 2], np.asarray(z) / np.linalg.norm(z), atol=1e-14)
+        np.testing.assert_allclose(R[:, 2], np.asarray(z_d) / np.linalg.norm(z_d), atol=1e-14)
         assert np.all(np.isfinite(R))
     # the grasp-frame recipe of docs/FRAMES.md: x = cross(world z, v) is horizontal
     for v in ([0.2, 0.9, 0.4], [-0.5, 0.1, -0.8], [0.0, 1.0, 0.0]):
@@ -214,8 +214,9 @@ def test_rotation_between_vectors() -> None:
     # reference value: z onto x is a quarter turn about +y
     np.testing.assert_allclose(fr.rotation_between_vectors([0, 0, 1], [1, 0, 0]), fr.rot_y(math.pi / 2), atol=1e-15)
     np.testing.assert_allclose(fr.rotation_between_vectors([0, 0, 1], [0, 0, 3]), np.eye(3), atol=0)
-    for a in ([0, 0, 1], [1, 0, 0], [0.3, -0.2, 0.9]):
-        R = fr.rotation_between_vectors(a, -np.asarray(a))  # anti-parallel: still a proper half turn
+    for a_list in ([0, 0, 1], [1, 0, 0], [0.3, -0.2, 0.9]):
+        a = np.asarray(a_list, dtype=float)
+        R = fr.rotation_between_vectors(a, -a)  # anti-parallel: still a proper half turn
         fr.as_rotation_matrix(R, tol=1e-12)
         np.testing.assert_allclose(R @ a, -np.asarray(a, dtype=float), atol=1e-12)
         assert fr.matrix_to_axis_angle(R)[1] == pytest.approx(math.pi)
@@ -255,7 +256,7 @@ def test_look_at() -> None:
         (lambda: fr.quat_wxyz_to_xyzw([2, 0, 0, 0]), "quaternion_wxyz"),
     ],
 )
-def test_bad_input_names_the_problem(call, match) -> None:  # type: ignore[no-untyped-def]
+def test_bad_input_names_the_problem(call, match) -> None:
     with pytest.raises(fr.FrameError, match=match):
         call()
 

@@ -39,7 +39,7 @@ def _targets(robot: Gen3Lite, n: int, seed: int) -> list[tuple[np.ndarray, np.nd
 def test_random_reachable_poses(robot: Gen3Lite, solver: IkSolver, mode: str) -> None:
     failures = []
     for k, (_, T) in enumerate(_targets(robot, 100, SEED)):
-        res = solver.solve(IkProblem(T, mode=mode), rng=k)  # type: ignore[arg-type]
+        res = solver.solve(IkProblem(T, mode=mode), rng=k)
         if not res.success:
             failures.append((k, res.reason, res.position_error_m, res.rotation_error_rad))
             continue
@@ -130,14 +130,14 @@ def test_unreachable_fails_cleanly(robot: Gen3Lite, solver: IkSolver) -> None:
 @pytest.mark.parametrize(
     ("make", "match"),
     [
-        (lambda: IkProblem(np.eye(4), mode="full"), "mode"),  # type: ignore[arg-type]
+        (lambda: IkProblem(np.eye(4), mode="full"), "mode"),
         (lambda: IkProblem(np.eye(3)), "T_base_target"),
         (lambda: IkProblem(np.eye(4), position_tol_m=-1.0), "position_tol_m"),
         (lambda: IkProblem(np.eye(4), max_seeds=0), "max_seeds"),
         (lambda: IkProblem(np.eye(4), limit_margin_rad=2.0), "limit_margin_rad"),
     ],
 )
-def test_bad_problems(make, match) -> None:  # type: ignore[no-untyped-def]
+def test_bad_problems(make, match) -> None:
     with pytest.raises(ValueError, match=match):
         make()
 
@@ -148,8 +148,40 @@ def test_bad_solve_arguments(solver: IkSolver) -> None:
     with pytest.raises(IkError, match="frame"):
         solver.solve(IkProblem(np.eye(4), frame="gripper"))
     with pytest.raises(IkError, match="IkProblem"):
-        solver.solve(np.eye(4))  # type: ignore[arg-type]
+        solver.solve(np.eye(4))
 
 
 def test_tool_frame_default(solver: IkSolver) -> None:
     assert IkProblem(np.eye(4)).frame == TOOL_FRAME
+
+
+def test_accept_filters_solutions(robot: Gen3Lite, solver: IkSolver) -> None:
+    q_true, T = _targets(robot, 1, SEED + 4)[0]
+    first = solver.solve(IkProblem(T), seeds=[q_true])
+    assert first.success and first.seed_index == 0
+    seen: list[np.ndarray] = []
+
+    def not_the_first(q: np.ndarray) -> bool:
+        seen.append(q)
+        return bool(np.max(np.abs(q - first.q)) > 0.1)
+
+    res = solver.solve(IkProblem(T), seeds=[q_true], accept=not_the_first)
+    assert res.success  # another IK branch exists within the limits for this target
+    assert np.max(np.abs(res.q - first.q)) > 0.1
+    assert len(seen) >= 2 and res.seed_index > 0
+    never = solver.solve(IkProblem(T, max_seeds=3), seeds=[q_true], accept=lambda q: False)
+    assert not never.success and never.reason == "rejected" and never.seeds_tried == 3
+    np.testing.assert_allclose(never.q, first.q, atol=1e-6)  # carries the first refused solution
+
+
+def test_solve_all_distinct_branches(robot: Gen3Lite, solver: IkSolver) -> None:
+    q = robot.named_pose("home")
+    T = robot.fk(q)
+    sols = solver.solve_all(IkProblem(T), seeds=[q], max_solutions=6)
+    assert 2 <= len(sols) <= 6
+    np.testing.assert_allclose(sols[0].q, q, atol=1e-9)  # the given seed's solution comes first
+    for i, a in enumerate(sols):
+        np.testing.assert_allclose(robot.fk(a.q)[:3, 3], T[:3, 3], atol=POS_TOL_M)
+        for b in sols[i + 1:]:
+            assert np.max(np.abs(a.q - b.q)) > 0.1
+    assert solver.solve_all(IkProblem(fr.make_transform(None, [2.0, 0.0, 0.0]))) == []

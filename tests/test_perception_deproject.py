@@ -9,6 +9,7 @@ from pomona.common import frames
 from pomona.common.messages import CameraIntrinsics
 from pomona.services.perception.deproject import (
     DepthLimits,
+    deproject_depth,
     deproject_pixels,
     depth_to_metres,
     transform_points,
@@ -93,3 +94,13 @@ def test_voxel_downsample_never_merges_groups_and_handles_edge_cases():
     assert voxel_downsample(np.zeros((0, 3), np.float32), 0.01).xyz.shape == (0, 3)
     with pytest.raises(ValueError, match="voxels"):
         voxel_downsample(np.array([[0.0, 0.0, 0.0], [1000.0, 0.0, 0.0]], np.float32), 0.001)
+
+
+def test_deproject_depth_from_raw_units_matches_the_float_path():
+    rng = np.random.default_rng(6)
+    intr, depth, mask = _small_frame(rng)
+    limits = DepthLimits(min_m=0.25, max_m=2.5)
+    a, ia = deproject_depth(depth, 0.001, mask, intr, limits)
+    b, ib = deproject_pixels(depth_to_metres(depth, 0.001), mask, intr, limits)
+    np.testing.assert_array_equal(ia, ib)
+    np.testing.assert_allclose(a, b, rtol=1e-6)

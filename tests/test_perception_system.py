@@ -36,7 +36,7 @@ from pomona.services.perception.pipeline import camera_to_tool_transform
 pytestmark = pytest.mark.slow
 
 _ids = itertools.count()
-SEED = 1001
+SEED = 1000  # 8 apples in view at the start pose
 
 
 def _have(module: str) -> bool:
@@ -86,8 +86,8 @@ def test_update_scene_and_apple_pose_against_the_twins_ground_truth():
     try:
         procs.start("sim", "sim", "--seed", str(SEED), "--robot-id", robot_id)
         watcher.wait_for(["sim"], 120.0)
-        procs.start("camera", "camera", "--driver", "sim", "--rate", "2", "--robot-id", robot_id)
-        procs.start("perception", "perception", "--mode", "oracle", "--robot-id", robot_id)
+        procs.start("camera", "camera", "--driver", "sim", "--rate", "1", "--robot-id", robot_id)
+        procs.start("perception", "perception", "--mode", "oracle", "--capture-timeout", "30", "--robot-id", robot_id)
         watcher.wait_for(["camera", "perception"], 120.0)
 
         frames_sub = Latest(session, ks.camera_frame, RgbdFrame)
@@ -134,6 +134,9 @@ def test_update_scene_and_apple_pose_against_the_twins_ground_truth():
             np.testing.assert_allclose(z, approach / np.linalg.norm(approach), atol=1e-6)
         dists = [r.apple.distance_to_camera_m for r in replies]
         assert dists == sorted(dists), "the queue is nearest first"
+        print(f"summary: {summary.message}; timings {summary.timings_ms}")
+        print("centre errors (mm):", np.round(np.array(centre_err) * 1e3, 2).tolist())
+        print("radius errors (mm):", np.round(np.array(radius_err) * 1e3, 2).tolist())
         # oracle labels: the error is the fit's alone (noise, occlusion by leaves)
         assert np.median(centre_err) < 0.005, centre_err
         assert np.median(radius_err) < 0.003, radius_err

@@ -160,7 +160,7 @@ def test_limits(robot: Gen3Lite) -> None:
         (lambda r: r.frame_pose_world(np.zeros(6), TOOL_FRAME, np.eye(3)), "T_world_base"),
     ],
 )
-def test_bad_input(robot: Gen3Lite, call, match) -> None:  # type: ignore[no-untyped-def]
+def test_bad_input(robot: Gen3Lite, call, match) -> None:
     with pytest.raises((RobotError, fr.FrameError), match=match):
         call(robot)
 

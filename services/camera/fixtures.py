@@ -21,6 +21,8 @@ from pomona.common.messages import CameraIntrinsics, RgbdFrame
 from . import folder
 from .drivers.base import FRAME_ID
 
+WARMUP_FRAMES = 2  # black frames recorded before the known ones (see write_sdk_recording)
+
 D435I_LIKE = CameraIntrinsics(width=640, height=480, fx=615.3, fy=615.9, cx=321.4, cy=238.6,
                               model="brown_conrady", coeffs=[0.0, 0.0, 0.0, 0.0, 0.0])
 
@@ -150,10 +152,16 @@ def write_sdk_recording(path: str | Path, count: int = 5, *, seed: int = 0,
         else:
             depths.append(np.full((depth_intrinsics.height, depth_intrinsics.width), constant_depth_mm + k,
                                   np.uint16))
-        stamps.append(1000.0 + k * 1000.0 / fps)
+        stamps.append(1000.0 + (k + WARMUP_FRAMES) * 1000.0 / fps)
+    # The SDK may lose the first frame of a stream (in the recorder or in the pipeline's
+    # syncer at playback start), so black warm-up frames go first; they are not returned.
+    warmup_color = np.zeros_like(colors[0]) if count else np.zeros((h, w, 3), np.uint8)
+    warmup_depth = np.zeros((depth_intrinsics.height, depth_intrinsics.width), np.uint16)
+    sequence = [(warmup_color, warmup_depth, 1000.0 + i * 1000.0 / fps) for i in range(WARMUP_FRAMES)]
+    sequence += list(zip(colors, depths, stamps, strict=True))
+    time.sleep(0.2)  # frames injected right after start() are often lost
     t_start = time.monotonic()
-    for k in range(count):
-        color, depth, stamp_ms = colors[k], depths[k], stamps[k]
+    for k, (color, depth, stamp_ms) in enumerate(sequence):
         time.sleep(max(0.0, t_start + k / fps - time.monotonic()))
         for sensor, profile, pixels, bpp in ((depth_sensor, depth_profile, depth, 2),
                                              (color_sensor, color_profile, color, 3)):

@@ -12,19 +12,21 @@
   the request says ``compress``. A malformed request, a bad ``timeout_s``, or no fresh frame
   within ``timeout_s`` is answered with an ``ErrorReply`` (``bad_request`` / ``timeout`` /
   ``unavailable``); the service keeps serving.
-* declares the liveliness token ``ks.health("camera")``; SIGTERM/SIGINT undeclares
-  everything, stops the driver and closes the session.
+* runs under ``common/service.py``'s ``run_service``: the liveliness token
+  ``ks.health("camera")`` is declared once the driver has started; SIGTERM/SIGINT
+  undeclares everything, stops the driver and closes the session. The end of a replay
+  with ``--once`` stops the service (status 0); a failing camera stops it with status 1;
+  a camera that cannot start (no device, no such file) exits with status 2 and says why.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import os
-import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -33,7 +35,8 @@ from pomona.common import frames
 from pomona.common.codec import MessageError, decode
 from pomona.common.keys import KeySpace
 from pomona.common.messages import CaptureRequest, ErrorReply, RgbdFrame
-from pomona.common.transport import TransportConfig, TypedPublisher, declare_token, open_session
+from pomona.common.service import ServiceContext, run_service, service_parser
+from pomona.common.transport import TypedPublisher
 
 from .captures import CaptureBook, CaptureRequestError, PendingCapture
 from .drivers import DRIVER_NAMES, CameraDriver, CameraError, EndOfStream, FrameTimeout
@@ -42,13 +45,16 @@ from .drivers.base import now_ns
 log = logging.getLogger("pomona.camera")
 
 SERVICE = "camera"
+RETRY_AFTER_S = 0.2  # after a failed read
+WARN_EVERY_S = 10.0
 
 
 class CameraService:
     """The frame loop (a thread) and the capture queryable around one driver."""
 
     def __init__(self, session: zenoh.Session, keyspace: KeySpace, driver: CameraDriver, *, rate_hz: float = 30.0,
-                 compress: bool = False, read_timeout_s: float | None = None) -> None:
+                 compress: bool = False, read_timeout_s: float | None = None,
+                 on_stopped: Callable[[], None] | None = None) -> None:
         if rate_hz < 0:
             raise ValueError(f"rate_hz must be >= 0 (0 = unlimited), got {rate_hz}")
         self.session = session
@@ -61,10 +67,10 @@ class CameraService:
         self.captures_answered = 0
         self.error: BaseException | None = None
         self.stopped = threading.Event()
+        self._on_stopped = on_stopped
         self._book: CaptureBook[zenoh.Query] = CaptureBook()
         self._pub: TypedPublisher[RgbdFrame] | None = None
         self._queryable: Any = None
-        self._token: Any = None
         self._thread: threading.Thread | None = None
         self._expiry: threading.Thread | None = None
 
@@ -74,7 +80,6 @@ class CameraService:
         self.driver.start()
         self._pub = TypedPublisher(self.session, self.keyspace.camera_frame, RgbdFrame, compress_images=self.compress)
         self._queryable = self.session.declare_queryable(self.keyspace.camera_capture, self._on_query)
-        self._token = declare_token(self.session, self.keyspace.health(SERVICE))
         self._thread = threading.Thread(target=self._loop, name="camera-loop", daemon=True)
         self._thread.start()
         self._expiry = threading.Thread(target=self._expiry_loop, name="camera-expiry", daemon=True)
@@ -125,6 +130,7 @@ class CameraService:
 
     def _loop(self) -> None:
         next_due = time.monotonic()
+        last_warning = -float("inf")
         try:
             while not self.stopped.is_set():
                 if not self.driver.paced_by_source and self.period_s:
@@ -134,7 +140,11 @@ class CameraService:
                 try:
                     frame = self.driver.read(self.read_timeout_s)
                 except FrameTimeout as exc:
-                    log.warning("%s", exc)
+                    now = time.monotonic()
+                    if now - last_warning >= WARN_EVERY_S:
+                        log.warning("%s (retrying; this warning repeats every %g s at most)", exc, WARN_EVERY_S)
+                        last_warning = now
+                    self.stopped.wait(RETRY_AFTER_S)  # a missing source can fail at once: do not spin
                     continue
                 self._answer(self._book.take_answered(frame), frame)
                 now = time.monotonic()
@@ -151,6 +161,8 @@ class CameraService:
             self.stopped.set()
             for p in self._book.take_all():
                 self._error(p.token, "unavailable", f"camera ({self.driver.name}) stopped")
+            if self._on_stopped is not None:
+                self._on_stopped()
 
     def close(self) -> None:
         self.stopped.set()
@@ -158,31 +170,33 @@ class CameraService:
             self._thread.join(timeout=self.read_timeout_s + 1.0)  # a daemon: cannot keep the process alive
         if self._expiry is not None:
             self._expiry.join(timeout=1.0)
-        for obj in (self._queryable, self._pub, self._token):
+        for obj in (self._queryable, self._pub):
             if obj is not None:
                 obj.undeclare()
         for p in self._book.take_all():
             self._error(p.token, "unavailable", "camera service stopping")
         self.driver.stop()
+        log.info("stopped after %d frames published, %d captures answered", self.published,
+                 self.captures_answered)
+        if self.error is not None:  # the exit status says the camera failed (run_service returns 1)
+            raise self.error
 
 
 # --------------------------------------------------------------------------- command line
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="pomona camera", description=__doc__.split("\n\n")[0])
+    p = service_parser(SERVICE, __doc__.split("\n\n")[0])
     p.add_argument("--driver", choices=DRIVER_NAMES, default="sim")
     p.add_argument("--rate", type=float, default=30.0, help="publish rate in Hz (0 = as fast as frames come)")
     p.add_argument("--path", help="replay: a folder from `pomona record`, or a RealSense .bag/.db3 file; "
                    "realsense: a .bag/.db3 recording to open as the device (the device code path, offline)")
     p.add_argument("--once", action="store_true", help="replay: stop at the end instead of looping")
-    p.add_argument("--robot-id", default=os.environ.get("POMONA_ROBOT_ID", "default"))
     p.add_argument("--serial", help="realsense: the device's serial number (default: the only one connected)")
     p.add_argument("--size", default="640x480", help="realsense: WIDTHxHEIGHT (default 640x480)")
     p.add_argument("--fps", type=int, default=30, help="realsense: device frame rate (default 30)")
     p.add_argument("--base-xyz", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
                    help="realsense: base_link position in world (m), for the camera pose from joint states")
     p.add_argument("--compress", action="store_true", help="publish JPEG colour and PNG depth instead of raw")
-    p.add_argument("--config", help="zenoh JSON5 config file (else POMONA_ZENOH_* environment variables)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -197,7 +211,7 @@ def make_driver(args: argparse.Namespace, session: zenoh.Session, ks: KeySpace) 
         from .drivers.replay import ReplayDriver
 
         if not args.path:
-            raise SystemExit("pomona camera --driver replay needs --path (a recorded folder or a .bag/.db3 file)")
+            raise CameraError("--driver replay needs --path (a folder from `pomona record`, or a .bag/.db3 file)")
         return ReplayDriver(args.path, loop=not args.once), []
     from .drivers.realsense import RealsenseDriver, StreamRequest
     from .pose import JointStatePose
@@ -205,45 +219,39 @@ def make_driver(args: argparse.Namespace, session: zenoh.Session, ks: KeySpace) 
     try:
         w, h = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
-        raise SystemExit(f"--size must be WIDTHxHEIGHT, e.g. 640x480; got {args.size!r}") from None
+        raise CameraError(f"--size must be WIDTHxHEIGHT, e.g. 640x480; got {args.size!r}") from None
     pose = JointStatePose(session, ks, base_pose_world=frames.make_transform(None, np.array(args.base_xyz)))
     return RealsenseDriver(serial=args.serial, request=StreamRequest(w, h, args.fps), pose_source=pose,
                            device_file=args.path, real_time=True, repeat=not args.once), [pose]
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s camera %(levelname)s %(message)s")
-    ks = KeySpace(args.robot_id)
-    cfg = TransportConfig.from_env(base=TransportConfig(config_file=args.config) if args.config else None)
-    session = open_session(cfg)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    extras: list[Any] = []
-    service: CameraService | None = None
+def build(ctx: ServiceContext) -> list[Any]:
+    args = ctx.args
+    driver, extras = make_driver(args, ctx.session, ctx.ks)
+    service = CameraService(ctx.session, ctx.ks, driver, rate_hz=args.rate, compress=args.compress,
+                            on_stopped=ctx.stop)
     try:
-        driver, extras = make_driver(args, session, ks)
-        service = CameraService(session, ks, driver, rate_hz=args.rate, compress=args.compress)
-        try:
-            service.start()
-        except CameraError as exc:
-            print(f"pomona camera: {exc}", file=sys.stderr)
-            return 2
-        log.info("driver %s publishing %s at %s, answering %s", driver.name, ks.camera_frame,
-                 f"{args.rate:g} Hz" if args.rate else "full speed", ks.camera_capture)
-        while not stop.is_set() and not service.stopped.is_set():
-            stop.wait(0.2)
-        return 1 if service.error is not None else 0
-    finally:
-        if service is not None:
-            service.close()
-            log.info("stopped after %d frames published, %d captures answered", service.published,
-                     service.captures_answered)
+        service.start()
+    except BaseException:
         for e in extras:
             e.close()
-        session.close()
+        raise
+    log.info("driver %s publishing %s at %s, answering %s", driver.name, ctx.ks.camera_frame,
+             f"{args.rate:g} Hz" if args.rate else "full speed", ctx.ks.camera_capture)
+    return [*extras, service]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args_list = sys.argv[1:] if argv is None else argv
+    verbose = parser.parse_args(args_list).verbose
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
+                        format="%(asctime)s camera %(levelname)s %(message)s")
+    try:
+        return run_service(SERVICE, build, args_list, parser=parser, exit_timeout_s=15.0)
+    except CameraError as exc:
+        print(f"pomona camera: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

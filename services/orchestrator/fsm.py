@@ -26,6 +26,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 # --------------------------------------------------------------------------- states
 
@@ -66,7 +67,7 @@ class FsmConfig:
     max_step_retries: int = 2  # a non-apple step (scene update, gripper, home) is retried this often
     max_scene_updates: int = 40
     match_tolerance_m: float = 0.03  # a detection within this of a remembered apple is that apple
-    grasp_squeeze_m: float = 0.01  # close to (diameter - squeeze)
+    grasp_squeeze_m: float = 0.02  # close to (estimated diameter - squeeze): the twin grasps when below the true one
     base_position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # base_link origin in world
     sweet_reach_m: float = 0.45  # reachability score peaks at this distance from the shoulder
 
@@ -382,7 +383,7 @@ def _stage(m: Machine, stage: str, t_s: float) -> Machine:
     return replace(m, draft=replace(d, stage=stage, t_stage_s=t_s, wall_s=wall))
 
 
-def _add(m: Machine, **changes: float | bool | int) -> Machine:
+def _add(m: Machine, **changes: Any) -> Machine:
     d = m.draft
     return m if d is None else replace(m, draft=replace(d, **changes))
 
@@ -558,18 +559,19 @@ def step(m: Machine, e: Event) -> Step:
     if key == (Phase.PLAN_AND_EXECUTE, "plan") and isinstance(e, PlanDone):
         m = _add(m, plan_time_s=(m.draft.plan_time_s if m.draft else 0.0) + e.plan_time_s)
         if not e.ok:
-            return _fail_try(m, "plan_failed", t, e.error or e.message, recover=False)
+            return _fail_try(m, "plan_failed", t, ": ".join(x for x in (e.error, e.message) if x), recover=False)
         return _issue(m, Phase.PLAN_AND_EXECUTE, "execute", lambda c: Execute(c, "apple", "before_grasp"))
     if isinstance(e, ExecuteDone) and m.draft is not None:
+        d = m.draft
         m = _add_robot(m, e.duration_s)
-        m = _add(m, hard_contacts=m.draft.hard_contacts + e.hard_contacts,
-                 soft_contacts=m.draft.soft_contacts + e.soft_contacts)
+        m = _add(m, hard_contacts=d.hard_contacts + e.hard_contacts, soft_contacts=d.soft_contacts + e.soft_contacts)
     if key == (Phase.PLAN_AND_EXECUTE, "execute") and isinstance(e, ExecuteDone):
         if not e.ok:
             return _fail_try(m, "aborted", t, f"approach {e.status}: {e.message}", recover=True)
-        assert m.current is not None
+        current = m.current
+        assert current is not None  # a try is in progress in PLAN_AND_EXECUTE
         m = _stage(m, "GRASP", t)
-        width = grasp_width_m(m.current, m.config)
+        width = grasp_width_m(current, m.config)
         return _issue(m, Phase.GRASP, "close", lambda c: CloseGripper(c, width))
     if key == (Phase.GRASP, "close") and isinstance(e, GripperDone):
         m = _add_robot(m, e.duration_s)
@@ -589,7 +591,8 @@ def step(m: Machine, e: Event) -> Step:
             if m.step_retries < m.config.max_step_retries:
                 m = replace(m, step_retries=m.step_retries + 1)
                 return _issue(m, Phase.PLACE, "plan", PlanBox)
-            return _fail_try(m, "place_failed", t, f"no plan to the box: {e.error or e.message}", recover=True)
+            why = ": ".join(x for x in (e.error, e.message) if x)
+            return _fail_try(m, "place_failed", t, f"no plan to the box: {why}", recover=True)
         return _issue(m, Phase.PLACE, "execute", lambda c: Execute(c, "box"))
     if key == (Phase.PLACE, "execute") and isinstance(e, ExecuteDone):
         if not e.ok:

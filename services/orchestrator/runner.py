@@ -40,6 +40,7 @@ from pomona.common.messages import (
     JointTrajectory,
     OrchestratorCommand,
     OrchestratorReply,
+    PlanningSceneSummary,
     PlanReply,
     PlanRequest,
     SceneUpdateRequest,
@@ -77,6 +78,7 @@ class Timeouts:
     apple_pose_s: float = 5.0
     stop_s: float = 2.0
     truth_s: float = 5.0
+    planner_scene_s: float = 10.0  # for the planner to rebuild its scene from a scene update
     execute_factor: float = 1.5  # x trajectory duration (an arm in real time) ...
     execute_margin_s: float = 15.0  # ... plus this
 
@@ -155,9 +157,10 @@ class Runner:
         self._attempt_pub = TypedPublisher(s, ks.orchestrator_attempt, HarvestAttempt)
         self._hb_pub = TypedPublisher(s, ks.arm_heartbeat, Heartbeat)
         self._joint_sub = Latest(s, ks.arm_joint_state, JointState)
+        self._planner_scene = Latest(s, ks.planner_scene, PlanningSceneSummary)
         self._watcher = LivenessWatcher(s, ks, self._on_liveliness)
         self._entities = [self._state_pub, self._event_pub, self._attempt_pub, self._hb_pub, self._joint_sub,
-                          self._watcher,
+                          self._planner_scene, self._watcher,
                           serve(s, ks.orchestrator_command, OrchestratorCommand, self._on_command)]
         if self.cfg.records_path:
             self._log = AttemptLog(self.cfg.records_path)
@@ -338,6 +341,10 @@ class Runner:
             timings = rep.timings_ms or {}
             update_ms = timings.get("total_excl_capture", timings.get("total", wall_ms))
             self._joints = None  # re-read after anything that may have moved
+            if rep.success and "planner" in self.cfg.required and not self._planner_has(rep.stamp_ns):
+                return fsm.SceneUpdated(cid=c.cid, ok=False, t_s=time.monotonic(),
+                                        message=f"the planner published no scene of this update within "
+                                        f"{to.planner_scene_s:.0f} s")
             if rep.success:
                 self.stats.scene_updates.append((float(update_ms), int(rep.n_apples)))
             if self.cfg.judge and rep.success:
@@ -350,11 +357,29 @@ class Runner:
             apple = None
             if rep.success and rep.apple is not None:
                 d = rep.apple
-                apple = fsm.Apple(d.apple_id, tuple(float(x) for x in d.centre_world_m), float(d.radius_m),
+                cx, cy, cz = (float(x) for x in d.centre_world_m)
+                apple = fsm.Apple(d.apple_id, (cx, cy, cz), float(d.radius_m),
                                   float(d.distance_to_camera_m), float(d.confidence))
             return fsm.AppleReceived(cid=c.cid, ok=True, apple=apple, remaining=rep.remaining if apple else 0,
                                      message=rep.message, t_s=time.monotonic())
         raise TypeError(f"the runner cannot execute {c!r}")
+
+    def _planner_has(self, stamp_ns: int) -> bool:
+        """Wait until the planner's scene is built from the update stamped ``stamp_ns`` (it rebuilds
+        asynchronously from perception's clouds, so a plan right after the update could use the old one)."""
+        deadline = time.monotonic() + self.cfg.timeouts.planner_scene_s
+        while True:
+            n = self._planner_scene.count
+            latest = self._planner_scene.get()
+            if latest is not None and latest.stamp_ns >= stamp_ns:
+                return True
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            try:
+                self._planner_scene.wait(left, newer_than=n)
+            except TransportError:
+                return False
 
     def _plan(self, c: fsm.Command, name: str, req: PlanRequest) -> fsm.Event:
         t0 = time.perf_counter()

@@ -61,7 +61,7 @@ def config_from_args(args: argparse.Namespace) -> RunnerConfig:
         raise SystemExit(f"--base-xyz needs 3 values, got {len(base)}")
     fcfg = fsm.FsmConfig(perceive=args.perceive, order=args.order, max_failures_per_apple=args.max_failures,
                          max_step_retries=args.max_step_retries, max_scene_updates=args.max_scene_updates,
-                         base_position_m=base)  # type: ignore[arg-type]
+                         base_position_m=(base[0], base[1], base[2]))
     return RunnerConfig(fsm=fcfg, timeouts=Timeouts(scene_s=args.scene_timeout_s), records_path=args.records,
                         judge=args.judge, home_rad=home, speed_scale=args.speed_scale, planner=args.planner,
                         plan_timeout_s=args.plan_timeout_s, wait_services_s=args.wait_services_s,
@@ -77,9 +77,10 @@ class LivePrinter:
         self._last = ""
 
     def state(self, s: FsmState) -> None:
-        if s.state == self._last:
+        key = s.state + (s.detail if s.state in ("IDLE", "WAIT_SERVICES") else "")
+        if key == self._last:
             return
-        self._last = s.state
+        self._last = key
         apple = f" apple {s.apple_id}" if s.apple_id is not None else ""
         detail = f"  ({s.detail})" if s.detail else ""
         print(f"[{time.monotonic() - self.t0:7.2f} s] {s.state:<17}{apple}  placed {s.placed}/{s.attempts}"

@@ -155,6 +155,10 @@ def fit_sphere_robust(points_cam: np.ndarray, *, fx: float = 615.0, cfg: RobustF
     if n < cfg.min_points:
         raise SphereFitError(f"a robust sphere fit needs at least {cfg.min_points} points", n)
     rng = np.random.default_rng(cfg.seed) if rng is None else rng
+    n_all = n
+    if n > cfg.max_refine_points:  # a close apple has 10k+ points; a seeded subset fits as well
+        p = p[rng.choice(n, cfg.max_refine_points, replace=False)]
+        n = p.shape[0]
     lo, hi = cfg.radius_range_m
     dist_cam = np.linalg.norm(p, axis=1)
     med_range = float(np.median(dist_cam))
@@ -189,7 +193,7 @@ def fit_sphere_robust(points_cam: np.ndarray, *, fx: float = 615.0, cfg: RobustF
             best_c = mean + best_r * mean / np.linalg.norm(mean)
 
     c, r = best_c, best_r
-    pr = p if n <= cfg.max_refine_points else p[rng.choice(n, cfg.max_refine_points, replace=False)]
+    pr = p
     inl = np.zeros(pr.shape[0], dtype=bool)
     for _ in range(2):  # trim, refit, trim again with the refined sphere
         inl = np.abs(np.linalg.norm(pr - c, axis=1) - r) < tau
@@ -205,7 +209,8 @@ def fit_sphere_robust(points_cam: np.ndarray, *, fx: float = 615.0, cfg: RobustF
         raise SphereFitError("robust sphere fit diverged", n)
     inl = np.abs(np.linalg.norm(p - c, axis=1) - r) < tau
     res = np.linalg.norm(p[inl] - c, axis=1) - r if inl.any() else np.array([0.0])
-    return SphereFit(c, float(r), n, int(inl.sum()), float(np.sqrt(np.mean(res**2))), ROBUST, clamped)
+    n_inliers = round(int(inl.sum()) * n_all / n)  # scaled back to all points when subsampled
+    return SphereFit(c, float(r), n_all, n_inliers, float(np.sqrt(np.mean(res**2))), ROBUST, clamped)
 
 
 def fit_thesis_baseline(points: np.ndarray, tool_origin: np.ndarray, cfg: BaselineConfig = BaselineConfig()) -> SphereFit:

@@ -33,6 +33,8 @@ def _ray_grid(width: int, height: int, fx: float, fy: float, cx: float, cy: floa
               coeffs: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
     u = np.arange(width, dtype=np.float64)
     v = np.arange(height, dtype=np.float64)
+    rx: np.ndarray
+    ry: np.ndarray
     if not any(coeffs):
         rx = np.broadcast_to(((u - cx) / fx)[None, :], (height, width))
         ry = np.broadcast_to(((v - cy) / fy)[:, None], (height, width))
@@ -75,6 +77,29 @@ def deproject_pixels(depth_m: np.ndarray, mask: np.ndarray, intr: CameraIntrinsi
     idx = np.flatnonzero(keep)
     rx, ry = ray_grid(intr)
     z = depth_m.ravel()[idx]
+    xyz = np.empty((idx.size, 3), dtype=np.float32)
+    xyz[:, 0] = rx.ravel()[idx] * z
+    xyz[:, 1] = ry.ravel()[idx] * z
+    xyz[:, 2] = z
+    return xyz, idx
+
+
+def deproject_depth(depth: np.ndarray, depth_scale_m: float, mask: np.ndarray, intr: CameraIntrinsics,
+                    limits: DepthLimits = DepthLimits()) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`deproject_pixels` straight from the raw uint16 depth image (``depth_scale_m`` per unit).
+
+    The range test runs on the integers, and only the kept pixels are converted to metres.
+    """
+    if depth.shape != (intr.height, intr.width) or mask.shape != depth.shape:
+        raise ValueError(f"depth {depth.shape} and mask {mask.shape} must both be {(intr.height, intr.width)}")
+    if depth.dtype.kind not in "ui":
+        raise ValueError(f"raw depth must be an unsigned integer image, got {depth.dtype}")
+    lo = max(limits.min_m, 0.0) / depth_scale_m
+    hi = limits.max_m / depth_scale_m
+    flat = depth.ravel()
+    idx = np.flatnonzero(mask.ravel() & (flat > lo) & (flat <= hi))
+    rx, ry = ray_grid(intr)
+    z = flat[idx].astype(np.float32) * np.float32(depth_scale_m)
     xyz = np.empty((idx.size, 3), dtype=np.float32)
     xyz[:, 0] = rx.ravel()[idx] * z
     xyz[:, 1] = ry.ravel()[idx] * z

@@ -32,6 +32,7 @@ from pomona.services.perception.model import (
     STRIDE_MULTIPLE,
     PomonaSegNet,
     build_model,
+    fuse_for_inference,
 )
 
 CHECKPOINT_FORMAT = "pomona-segnet-v1"
@@ -269,10 +270,11 @@ class Segmenter:
         self.backend = backend
         self._ort = None
         if backend == "torch":
-            self.model = self.model.to(self.device).to(memory_format=torch.channels_last)
+            fused = fuse_for_inference(self.model)
+            self.model = fused.to(self.device).to(memory_format=torch.channels_last)
         else:
             onnx_file = Path(onnx_path) if onnx_path else path.with_suffix(".onnx")
-            if not onnx_file.is_file():
+            if not onnx_file.is_file() or onnx_file.stat().st_mtime < path.stat().st_mtime:
                 export_onnx(self.model, onnx_file)
             self._ort = _onnx_session(onnx_file, num_threads)
 
@@ -335,3 +337,55 @@ def _onnx_session(path: Path, num_threads: int | None):
     if num_threads:
         opts.intra_op_num_threads = num_threads
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def benchmark(seg: Segmenter, rgb: np.ndarray, n: int = 30, warmup: int = 3) -> dict[str, float]:
+    """Median and p90 of total / network / post-processing time of :meth:`Segmenter.infer` (ms)."""
+    import time
+
+    for _ in range(warmup):
+        seg.infer(rgb)
+    total, net, post = [], [], []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        r = seg.infer(rgb)
+        total.append(1e3 * (time.perf_counter() - t0))
+        net.append(r.timings_ms["network_ms"])
+        post.append(r.timings_ms["postprocess_ms"])
+    return {"infer_ms_median": float(np.median(total)), "infer_ms_p90": float(np.percentile(total, 90)),
+            "network_ms_median": float(np.median(net)), "postprocess_ms_median": float(np.median(post)), "n": n}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m pomona.services.perception.infer [--bench N] [--image PNG]``: time the segmenter."""
+    import argparse
+    import json
+    import sys
+
+    p = argparse.ArgumentParser(prog="python -m pomona.services.perception.infer", description=main.__doc__)
+    p.add_argument("--weights", default=None)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--backend", default="torch", choices=("torch", "onnx", "both"))
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--bench", type=int, default=30, help="timed runs")
+    p.add_argument("--image", default=None, help="an RGB image (default: a twin frame if available, else noise)")
+    a = p.parse_args(sys.argv[1:] if argv is None else argv)
+    torch.set_num_threads(a.threads)
+    if a.image:
+        bgr = cv2.imread(a.image, cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise SystemExit(f"cannot read {a.image}")
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    else:
+        rgb = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    results = {"image_hw": list(rgb.shape[:2]), "threads": a.threads, "device": a.device}
+    for backend in (("torch", "onnx") if a.backend == "both" else (a.backend,)):
+        seg = Segmenter(a.weights, device=a.device, backend=backend, num_threads=a.threads)
+        results[backend] = benchmark(seg, rgb, a.bench)
+        results["model"] = {"name": seg.model_name, "sha256": seg.sha256}
+    print(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

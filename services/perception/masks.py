@@ -66,10 +66,27 @@ def as_segmentation(result: Any, source: str = "model") -> Segmentation:
 
 @dataclass(frozen=True)
 class AppleMask:
+    """One apple's eroded mask, kept as its bounding-box crop (``crop`` covers rows y0:y1, cols x0:x1)."""
+
     instance_id: int
-    mask: np.ndarray  # bool HxW, after erosion
+    crop: np.ndarray  # bool (y1 - y0, x1 - x0), after erosion
+    y0: int
+    x0: int
+    image_shape: tuple[int, int]
     n_pixels_before_erosion: int
     confidence: float  # mean pixel confidence of the instance (1.0 without a confidence map)
+
+    @property
+    def mask(self) -> np.ndarray:
+        """The full-image bool mask (built on demand)."""
+        out = np.zeros(self.image_shape, dtype=bool)
+        out[self.y0:self.y0 + self.crop.shape[0], self.x0:self.x0 + self.crop.shape[1]] = self.crop
+        return out
+
+    def flat_indices(self) -> np.ndarray:
+        """Indices ``v * W + u`` of the mask's pixels."""
+        ys, xs = np.nonzero(self.crop)
+        return (ys + self.y0) * self.image_shape[1] + (xs + self.x0)
 
 
 @dataclass(frozen=True)
@@ -138,10 +155,8 @@ def build_masks(seg: Segmentation, *, apple_erosion_px: int = 2, min_apple_pixel
             if int(eroded.sum()) < min_apple_pixels:
                 dropped.append(int(iid))
                 continue
-            full = np.zeros((h, w), dtype=bool)
-            full[y0:y1, x0:x1] = eroded
             conf = 1.0 if seg.confidence is None else float(seg.confidence[yy, xx].mean())
-            apples.append(AppleMask(int(iid), full, e - s, conf))
+            apples.append(AppleMask(int(iid), eroded, y0, x0, (h, w), e - s, conf))
     branch = cm == PixelClass.BRANCH
     wire = cm == PixelClass.METAL_WIRE
     background = cm == PixelClass.BACKGROUND

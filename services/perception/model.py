@@ -3,13 +3,16 @@
 ``PomonaSegNet`` maps an RGB image (N, 3, H, W), H and W multiples of 16, to
 
 * ``semantic``: logits over the 5 :class:`~pomona.common.messages.PixelClass` values at FULL
-  resolution (trellis wires are 1-3 px wide, so the last decoder stage and the head run at the
-  input resolution, fed by a cheap full-resolution skip from the image itself);
+  resolution: trellis wires are 1-3 px wide. The head sees the raw pixels losslessly
+  (space-to-depth of the input, 2x2 pixels -> 12 channels at 1/2 resolution) beside the decoder
+  features, and predicts 2x2 sub-pixel logits that a pixel shuffle puts back at full resolution
+  (ESPCN style), so every input pixel gets its own logits while all convolutions run at <= 1/2
+  resolution (full-resolution convolutions cost most of the CPU time);
 * ``heatmap``: apple-centre heatmap logits, (N, 1, H/4, W/4) (Panoptic-DeepLab style);
 * ``offset``: per-pixel offset to the apple centre, (N, 2, H/4, W/4), as (dy, dx) in full-resolution
   pixels divided by :data:`OFFSET_SCALE_PX`.
 
-Encoder: strided 3x3 stem and stages of depthwise-separable residual blocks (1/2 .. 1/16), the
+Encoder: a 3x3 stem on the space-to-depth input and stages of depthwise-separable residual blocks (1/2 .. 1/16), the
 last stage with dilation for context. Decoder: upsample + add skip at 1/8, 1/4 (where the
 instance heads branch off), 1/2 and 1/1. No pretrained weights exist for it; it is trained from
 scratch on twin data by :mod:`pomona.services.perception.train`.
@@ -34,7 +37,7 @@ STRIDE_MULTIPLE = 16
 class ModelConfig:
     """Channel widths of the network; stored in every checkpoint."""
 
-    full: int = 8  # full-resolution skip and head
+    full: int = 8  # head width per sub-pixel (the head has 4x this at 1/2 resolution)
     c2: int = 16  # 1/2
     c4: int = 32  # 1/4
     c8: int = 64  # 1/8
@@ -100,7 +103,7 @@ class Fuse(nn.Module):
         self.pw = _conv_bn(c_skip, c_skip, 1)
 
     def forward(self, coarse: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
-        up = nnf.interpolate(self.proj(coarse), size=skip.shape[-2:], mode="bilinear", align_corners=False)
+        up = nnf.interpolate(self.proj(coarse), scale_factor=2.0, mode="bilinear", align_corners=False)
         return self.pw(self.dw(nnf.relu(up + skip, inplace=True)))
 
 
@@ -109,9 +112,8 @@ class PomonaSegNet(nn.Module):
         super().__init__()
         c = config or ModelConfig()
         self.config = c
-        # full-resolution skip: a cheap look at the raw pixels (thin wires live here)
-        self.full = _conv_bn(3, c.full, 3)
-        self.stem = _conv_bn(3, c.c2, 3, 2)  # 1/2
+        self.s2d = nn.PixelUnshuffle(2)  # (3, H, W) -> (12, H/2, W/2), lossless
+        self.stem = _conv_bn(12, c.c2, 3)  # 1/2
         self.down4 = Down(c.c2, c.c4)
         self.stage4 = nn.Sequential(*[DSBlock(c.c4) for _ in range(c.blocks4)])
         self.down8 = Down(c.c4, c.c8)
@@ -121,29 +123,38 @@ class PomonaSegNet(nn.Module):
         self.fuse8 = Fuse(c.c16, c.c8)
         self.fuse4 = Fuse(c.c8, c.c4)
         self.fuse2 = Fuse(c.c4, c.c2)
-        self.fuse1 = Fuse(c.c2, c.full)
-        self.sem_head = nn.Sequential(_conv_bn(c.full, c.full, 3, groups=c.full), nn.Conv2d(c.full, c.n_classes, 1))
+        self.head_in = _conv_bn(c.c2 + 12, c.full * 4, 1)
+        self.head_dw = _conv_bn(c.full * 4, c.full * 4, 3, groups=c.full * 4)
+        self.head_out = nn.Conv2d(c.full * 4, c.n_classes * 4, 1)
+        self.d2s = nn.PixelShuffle(2)
         self.inst = _conv_bn(c.c4, c.c4, 3, groups=c.c4)
         self.heat_head = nn.Conv2d(c.c4, 1, 1)
         self.offset_head = nn.Conv2d(c.c4, 2, 1)
         nn.init.constant_(self.heat_head.bias, -4.0)  # start near "no centre anywhere"
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        f1 = self.full(x)
-        f2 = self.stem(x)
+        raw2 = self.s2d(x)
+        f2 = self.stem(raw2)
         f4 = self.stage4(self.down4(f2))
         f8 = self.stage8(self.down8(f4))
         f16 = self.stage16(self.down16(f8))
         d8 = self.fuse8(f16, f8)
         d4 = self.fuse4(d8, f4)
         d2 = self.fuse2(d4, f2)
-        d1 = self.fuse1(d2, f1)
+        h = self.head_dw(self.head_in(torch.cat([d2, raw2], dim=1)))
         inst = self.inst(d4)
         return {
-            "semantic": self.sem_head(d1),
+            "semantic": self.d2s(self.head_out(h)),
             "heatmap": self.heat_head(inst),
             "offset": self.offset_head(inst),
         }
+
+
+def fuse_for_inference(model: PomonaSegNet) -> nn.Module:
+    """Fold every BatchNorm into its convolution (eval mode, torch.fx); same outputs, faster on CPU."""
+    from torch.fx.experimental.optimization import fuse
+
+    return fuse(model.eval())
 
 
 def normalise_image(rgb_u8: torch.Tensor) -> torch.Tensor:

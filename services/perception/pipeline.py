@@ -19,8 +19,7 @@ from pomona.common.messages import AppleDetection, LabeledPointCloud, LabelImage
 from pomona.services.perception import apples as ap
 from pomona.services.perception.deproject import (
     DepthLimits,
-    deproject_pixels,
-    depth_to_metres,
+    deproject_depth,
     voxel_downsample,
 )
 from pomona.services.perception.masks import SceneMasks, Segmentation, build_masks
@@ -198,22 +197,23 @@ def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig 
 
     # ---- deprojection: every labelled pixel with valid depth, once
     h, w = intr.height, intr.width
-    depth_m = depth_to_metres(frame.depth, frame.depth_scale_m)
-    group = np.full(h * w, -1, dtype=np.int64)  # -1 = not projected (eroded apple rims, apple pixels without id)
-    for cls, mask in ((PixelClass.LEAVES, masks.leaves), (PixelClass.BRANCH, masks.branch),
-                      (PixelClass.METAL_WIRE, masks.metal_wire), (PixelClass.BACKGROUND, masks.background)):
-        if cls in cfg.cloud_classes:
-            if cfg.soft_pixel_stride > 1 and cls in (PixelClass.LEAVES, PixelClass.BACKGROUND):
-                mask = mask & _stride_grid(h, w, cfg.soft_pixel_stride)
-            group[mask.ravel()] = int(cls)
+    # group of each pixel: its class (for the cloud classes), n_base + k for apple k, -1 = not projected
+    # (eroded apple rims, apple pixels without id, classes not asked for, soft pixels off the stride grid)
     n_base = len(PixelClass)
+    lut = np.full(256, -1, dtype=np.int32)
+    for cls in cfg.cloud_classes:
+        if cls is not PixelClass.APPLE:
+            lut[int(cls)] = int(cls)
+    group = lut[seg.class_map].ravel()
+    if cfg.soft_pixel_stride > 1:
+        off_grid = ~_stride_grid(h, w, cfg.soft_pixel_stride).ravel()
+        soft = (group == int(PixelClass.LEAVES)) | (group == int(PixelClass.BACKGROUND))
+        group[soft & off_grid] = -1
     for k, am in enumerate(masks.apples):
-        group[am.mask.ravel()] = n_base + k
-    xyz_cam, idx = deproject_pixels(depth_m, (group >= 0).reshape(h, w), intr, cfg.depth)
+        group[am.flat_indices()] = n_base + k
+    xyz_cam, idx = deproject_depth(frame.depth, frame.depth_scale_m, (group >= 0).reshape(h, w), intr, cfg.depth)
     grp = group[idx]
-    if not np.all(np.isfinite(xyz_cam)):
-        raise BadFrameError("deprojected points are not finite (NaN in depth or intrinsics)")
-    xyz_world = (xyz_cam.astype(np.float64) @ t_world_cam[:3, :3].T + t_world_cam[:3, 3]).astype(np.float32)
+    xyz_world = xyz_cam @ t_world_cam[:3, :3].T.astype(np.float32) + t_world_cam[:3, 3].astype(np.float32)
     t2 = time.perf_counter()
 
     # ---- per-class clouds, voxel-downsampled in world (camera clouds: the same voxels mapped back)
@@ -225,7 +225,7 @@ def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig 
     t_cam_world = frames.invert(t_world_cam)
     clouds_world: dict[PixelClass, LabeledPointCloud] = {}
     clouds_camera: dict[PixelClass, LabeledPointCloud] = {}
-    for cls in cfg.cloud_classes:
+    for cls in PixelClass:  # a class left out of cfg.cloud_classes gets an empty cloud
         sel = v_cls == int(cls)
         clouds_world[cls] = _cloud(frame, WORLD_FRAME, vox.xyz[sel], cls, v_inst[sel])
         if cfg.camera_clouds:

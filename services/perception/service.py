@@ -9,7 +9,8 @@
   inference, masks, deprojection, apples, publish, total, total_excl_capture). It runs on a
   worker thread, never on zenoh's.
 * published (latched: a late subscriber can fetch the last value with ``fetch_latest``):
-  ``ks.perception_cloud(<class>)`` (``LabeledPointCloud`` in world, voxel-downsampled),
+  ``ks.perception_cloud(<class>)`` for all five classes (``LabeledPointCloud`` in world,
+  voxel-downsampled; the background one is empty unless ``--background-cloud``),
   ``ks.perception_apples`` (``AppleList``, queue order), ``ks.perception_labels`` (``LabelImage``,
   subsampled) and ``ks.perception_summary``.
 * ``ks.perception_apple_pose`` (``ApplePoseRequest`` -> ``ApplePoseReply``) pops the next apple
@@ -20,16 +21,15 @@
   or ``"timeout"``. Each failed update also publishes a ``success=False`` summary with the
   reason and empties the queue (so ``apple_pose`` never serves apples of an older scene). The
   service keeps serving.
-* liveliness token ``ks.health("perception")``; SIGTERM/SIGINT undeclares everything and
-  closes the session.
+* runs under ``common/service.run_service``: the liveliness token ``ks.health("perception")``
+  is declared once everything is up; SIGTERM/SIGINT undeclares everything and closes the session.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import os
-import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -51,15 +51,13 @@ from pomona.common.messages import (
     SceneUpdateRequest,
     SceneUpdateSummary,
 )
+from pomona.common.service import run_service, service_parser
 from pomona.common.transport import (
     LatchedPublisher,
     QueryTimeout,
     RemoteError,
     ServiceError,
-    TransportConfig,
     TransportError,
-    declare_token,
-    open_session,
     query,
     serve,
 )
@@ -72,7 +70,13 @@ from pomona.services.perception.oracle import (
     OracleLabels,
     segmentation_from_render,
 )
-from pomona.services.perception.pipeline import BadFrameError, PerceptionConfig, SceneUpdate, run_scene_update
+from pomona.services.perception.pipeline import (
+    BadFrameError,
+    PerceptionConfig,
+    SceneUpdate,
+    camera_to_tool_transform,
+    run_scene_update,
+)
 
 log = logging.getLogger("pomona.perception")
 
@@ -125,7 +129,8 @@ class PerceptionService:
 
     def start(self) -> None:
         s, ks = self.session, self.ks
-        for cls in self.config.cloud_classes:
+        camera_to_tool_transform()  # builds the robot model once, before the first update
+        for cls in PixelClass:  # every class, every update (empty when left out of cloud_classes)
             self._cloud_pubs[cls] = LatchedPublisher(s, ks.perception_cloud(cls), LabeledPointCloud)
         self._apples_pub = LatchedPublisher(s, ks.perception_apples, AppleList)
         self._labels_pub = LatchedPublisher(s, ks.perception_labels, LabelImage)
@@ -134,7 +139,7 @@ class PerceptionService:
         self._objs.append(serve(s, ks.perception_update_scene, SceneUpdateRequest, self.update_scene,
                                 threaded=True, max_workers=1, max_pending=4))
         self._objs.append(serve(s, ks.perception_apple_pose, ApplePoseRequest, self.apple_pose))
-        self._objs.append(declare_token(s, ks.health(SERVICE)))
+        # the liveliness token ks.health("perception") is declared by run_service once this is up
 
     def close(self) -> None:
         for obj in reversed(self._objs):
@@ -282,7 +287,7 @@ def _thresholds(items: list[str] | None) -> dict[str, float] | None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="pomona perception", description=__doc__.split("\n\n")[0])
+    p = service_parser(SERVICE, __doc__.split("\n\n")[0])
     p.add_argument("--mode", choices=MODES, default="model",
                    help="model: the segmentation network; oracle: the twin's ground-truth labels (testing only)")
     p.add_argument("--weights", help="model weights (.pt); default: the shipped models/pomona_segnet.pt")
@@ -291,7 +296,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threshold", action="append", metavar="CLASS=P",
                    help="per-class confidence threshold (repeatable); thesis defaults apple=0.5 branch=0.33 "
                         "metal_wire=0.1 background=0.1")
-    p.add_argument("--robot-id", default=os.environ.get("POMONA_ROBOT_ID", "default"))
     p.add_argument("--method", choices=ap.METHODS, default=ap.ROBUST, help="apple centre/radius estimate to queue")
     p.add_argument("--queue-order", choices=ap.QUEUE_ORDERS, default="nearest")
     p.add_argument("--erosion-px", type=int, default=PerceptionConfig.apple_erosion_px,
@@ -301,20 +305,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--oracle-frame", choices=FRAME_SOURCES, default="camera",
                    help="oracle mode: take the frame from the camera service (default) or the twin's render")
     p.add_argument("--capture-timeout", type=float, default=5.0, help="seconds to wait for the camera's frame")
-    p.add_argument("--config", help="zenoh JSON5 config file (else POMONA_ZENOH_* environment variables)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    classes = (PixelClass.LEAVES, PixelClass.APPLE, PixelClass.BRANCH, PixelClass.METAL_WIRE)
+    classes: tuple[PixelClass, ...] = (PixelClass.LEAVES, PixelClass.APPLE, PixelClass.BRANCH, PixelClass.METAL_WIRE)
     if args.background_cloud:
         classes = (*classes, PixelClass.BACKGROUND)
-    config = PerceptionConfig(apple_erosion_px=args.erosion_px, voxel_m=args.voxel_m, method=args.method,
-                              queue_order=args.queue_order, cloud_classes=classes)
+    try:
+        config = PerceptionConfig(apple_erosion_px=args.erosion_px, voxel_m=args.voxel_m, method=args.method,
+                                  queue_order=args.queue_order, cloud_classes=classes)
+    except ValueError as exc:
+        parser.error(str(exc))
     segment = None
     if args.mode == "model":
         try:
@@ -323,19 +331,13 @@ def main(argv: list[str] | None = None) -> int:
             log.error("cannot load the segmentation model: %s (use --mode oracle with the twin to run without it)",
                       exc)
             return 2
-    cfg = TransportConfig.from_env(base=TransportConfig(config_file=args.config) if args.config else None)
-    ks = KeySpace(args.robot_id)
-    session = open_session(cfg)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    service = PerceptionService(session, ks, mode=args.mode, segment=segment, config=config,
-                                capture_timeout_s=args.capture_timeout, oracle_frame_source=args.oracle_frame)
-    try:
+
+    def build(session: zenoh.Session, ks: KeySpace) -> list[PerceptionService]:
+        service = PerceptionService(session, ks, mode=args.mode, segment=segment, config=config,
+                                    capture_timeout_s=args.capture_timeout, oracle_frame_source=args.oracle_frame)
         service.start()
-        log.info("perception up (mode %s) on %s", args.mode, ks.prefix)
-        stop.wait()
-    finally:
-        service.close()
-        session.close()
-    return 0
+        log.info("perception (mode %s) serving %s and %s", args.mode, ks.perception_update_scene,
+                 ks.perception_apple_pose)
+        return [service]
+
+    return run_service(SERVICE, build, argv, parser=parser)

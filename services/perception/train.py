@@ -37,7 +37,13 @@ from pomona.services.perception.infer import (
     resolve_thresholds,
 )
 from pomona.services.perception.metrics import SegmentationEvaluator
-from pomona.services.perception.model import OFFSET_SCALE_PX, ModelConfig, PomonaSegNet, build_model
+from pomona.services.perception.model import (
+    OFFSET_SCALE_PX,
+    ModelConfig,
+    PomonaSegNet,
+    build_model,
+    fuse_for_inference,
+)
 
 HEAT_STRIDE = 4
 HEAT_SIGMA_PX = 8.0  # Gaussian of the centre target, full-resolution pixels
@@ -49,7 +55,7 @@ class TrainConfig:
     epochs: int = 10
     steps_per_epoch: int = 100
     batch: int = 8
-    crop_hw: tuple[int, int] = (256, 320)
+    crop_hw: tuple[int, int] = (192, 256)
     optimizer: str = "adamw"
     lr: float = 3e-3
     weight_decay: float = 1e-4
@@ -62,7 +68,7 @@ class TrainConfig:
     seed: int = 0
     threads: int = 2
     val_fraction: float = 0.1
-    max_val: int = 24
+    max_val: int = 16
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
 
@@ -209,11 +215,12 @@ def evaluate_model(model: PomonaSegNet, samples: Sequence[LabeledSample], thresh
     grouping = grouping or GroupingParams()
     ev = SegmentationEvaluator()
     model.eval()
+    fused = fuse_for_inference(model).to(memory_format=torch.channels_last)
     with torch.inference_mode():
         for s in samples:
             padded = pad_to_multiple(s.rgb)
             x = torch.from_numpy(padded).permute(2, 0, 1)[None].float().div_(127.5).sub_(1.0)
-            out = model(x.contiguous(memory_format=torch.channels_last))
+            out = fused(x.contiguous(memory_format=torch.channels_last))
             res = postprocess(out, thr, grouping, s.rgb.shape[:2])
             ev.add(res.class_map, res.confidence, res.instance_map, {i.id: i.score for i in res.instances},
                    s.class_map, s.instance_map)
@@ -269,10 +276,11 @@ def _val_summary(m: dict) -> dict:
     }
 
 
-def lr_at(step: int, total: int, cfg: TrainConfig) -> float:
+def lr_at(step: int, total: int, cfg: TrainConfig, progress: float | None = None) -> float:
+    """Linear warm-up, then cosine decay to 2 % over ``progress`` (default step / total) in [0, 1]."""
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
-    t = (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps)
+    t = (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps) if progress is None else progress
     return cfg.lr * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
 
 
@@ -323,9 +331,16 @@ def train(
         sums: dict[str, float] = {}
         bar = tqdm(range(cfg.steps_per_epoch), desc=f"epoch {epoch}/{cfg.epochs}", disable=not progress,
                    leave=False, file=sys.stderr)
+        n_steps = 0
         for _ in bar:
+            # with a time limit the schedule follows whichever runs out first: steps or time
+            progress = step / total
+            if time_limit_s is not None:
+                progress = max(progress, (time.perf_counter() - t_start) / time_limit_s)
+                if progress >= 1.0:
+                    break
             for g in opt.param_groups:
-                g["lr"] = lr_at(step, total, cfg)
+                g["lr"] = lr_at(step, total, cfg, progress)
             batch = sampler.next()
             losses = compute_losses(model(batch["image"]), batch, cfg)
             opt.zero_grad(set_to_none=True)
@@ -333,13 +348,16 @@ def train(
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
             opt.step()
             step += 1
+            n_steps += 1
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach())
             bar.set_postfix(loss=f"{float(losses['loss'].detach()):.3f}")
-        train_means = {k: v / cfg.steps_per_epoch for k, v in sums.items()}
+        if n_steps == 0:  # the time budget ran out at an epoch boundary
+            break
+        train_means = {k: v / n_steps for k, v in sums.items()}
         val = _val_summary(evaluate_model(model, val_samples))
         entry = {"epoch": epoch, "step": step, "elapsed_s": time.perf_counter() - t_start,
-                 "lr": lr_at(step - 1, total, cfg), "train": train_means, "val": val}
+                 "lr": opt.param_groups[0]["lr"], "train": train_means, "val": val}
         history.append(entry)
         info = {"epoch": epoch, "val": val, "n_train": len(train_samples), "n_val": len(val_samples)}
         save_checkpoint(out / "last.pt", model, cfg, info)
@@ -356,7 +374,7 @@ def train(
                   f"apple AP50 {val['apple_instance_ap50']}  wire IoU {val['wire_iou']}", file=sys.stderr)
         if on_epoch is not None:
             on_epoch(epoch, val)
-        if time_limit_s is not None and time.perf_counter() - t_start > time_limit_s:
+        if time_limit_s is not None and time.perf_counter() - t_start >= time_limit_s:
             break
     return {"best": best_summary, "history": history, "best_path": str(out / "best.pt")}
 
@@ -373,14 +391,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--steps-per-epoch", type=int, default=100)
     p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--crop", default="256x320", help="training crop HxW (multiples of 16)")
+    p.add_argument("--crop", default="192x256", help="training crop HxW (multiples of 16)")
     p.add_argument("--optimizer", choices=("sgd", "adamw"), default="adamw")
     p.add_argument("--lr", type=float, default=None, help="default 3e-3 (adamw) or 0.05 (sgd)")
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--warmup-steps", type=int, default=50)
     p.add_argument("--limit", type=int, default=None, help="use at most this many samples")
-    p.add_argument("--time-limit-min", type=float, default=None, help="stop after the epoch that passes this")
+    p.add_argument("--time-limit-min", type=float, default=None,
+                   help="wall-clock budget: the LR schedule follows it and training stops when it is spent")
     p.add_argument("--init", default=None, help="start from these weights")
     p.add_argument("--augment", default=None, help="JSON dict overriding AugmentConfig fields")
     p.add_argument("--model", default=None, help="JSON dict overriding ModelConfig fields")
@@ -407,6 +427,7 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
     lr = a.lr if a.lr is not None else (0.05 if a.optimizer == "sgd" else 3e-3)
     return TrainConfig(epochs=a.epochs, steps_per_epoch=a.steps_per_epoch, batch=a.batch, crop_hw=parse_crop(a.crop),
                        optimizer=a.optimizer, lr=lr, weight_decay=a.weight_decay, seed=a.seed, threads=a.threads,
+                       warmup_steps=a.warmup_steps,
                        augment=aug, model=model)
 
 

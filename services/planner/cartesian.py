@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
-
 from pomona.services.planner.goals import IkSolver, IkTarget
 
 
 def straight_line(solver: IkSolver, q_from: np.ndarray, start: IkTarget, end: IkTarget,
-                  step_m: float = 0.005, max_joint_step_rad: float = 0.15) -> np.ndarray | None:
+                  step_m: float = 0.01, max_joint_step_rad: float = 0.15) -> np.ndarray | None:
     """Joint waypoints that move tool_frame on the segment start -> end with a fixed approach axis.
 
     Returns None where IK loses track or a joint jumps (a singularity or a limit on the way).

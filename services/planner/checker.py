@@ -10,13 +10,13 @@ path) is checked in one call to ``pinocchio.computeCollisionsInParallel`` over a
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from functools import lru_cache
 
 import coal
 import numpy as np
 import pinocchio as pin
-
 from pomona.common import robot as robot_lib
 from pomona.common import robot_description as rd
 from pomona.services.planner import robot_model as rm
@@ -82,7 +82,7 @@ class CollisionChecker:
                             False))
         apple_voxels = apple_occupancy(scene, target_apple_id)
         if apple_voxels.shape[0]:
-            octree = coal.makeOctree(np.ascontiguousarray(apple_voxels), res)
+            octree = coal.makeOctree(np.ascontiguousarray(apple_voxels), scene.config.apple_resolution_m)
             env_ids.append((gm.addGeometryObject(pin.GeometryObject("apples", 0, pin.SE3.Identity(), octree)),
                             False))
         mesh = static_cell_mesh(scene)
@@ -113,6 +113,7 @@ class CollisionChecker:
             self.pool.getGeometryData(0).collisionRequests[i].security_margin = fine[i]
             self.coarse_pool.getGeometryData(0).collisionRequests[i].security_margin = coarse[i]
         self.n_checks = 0
+        self.check_time_s = 0.0  # time spent inside coal/pinocchio calls
 
     # ---------------------------------------------------------------- configurations
     @staticmethod
@@ -124,8 +125,11 @@ class CollisionChecker:
         self.n_checks += 1
         if not self.within_limits(q):
             return True
-        return bool(pin.computeCollisions(self.model, self.data, self.geom_model, self.geom_data,
-                                          np.asarray(q, dtype=np.float64), True))
+        t0 = time.perf_counter()
+        hit = bool(pin.computeCollisions(self.model, self.data, self.geom_model, self.geom_data,
+                                         np.asarray(q, dtype=np.float64), True))
+        self.check_time_s += time.perf_counter() - t0
+        return hit
 
     def colliding_pairs(self, q: np.ndarray) -> list[tuple[str, str]]:
         """Names of colliding pairs at ``q`` (diagnostics)."""
@@ -144,7 +148,11 @@ class CollisionChecker:
         if not (np.all(qs >= LOWER) and np.all(qs <= UPPER)):
             return False
         pool = self.coarse_pool if coarse else self.pool
+        t0 = time.perf_counter()
         res = pin.computeCollisionsInParallel(1, pool, np.asfortranarray(qs.T), True, True)
+        self.check_time_s += time.perf_counter() - t0
+        # with stop-at-first-in-batch the configurations after a hit are not checked
+        self.n_checks += (int(np.argmax(res)) + 1 if np.any(res) else qs.shape[0]) - qs.shape[0]
         return not bool(np.any(res))
 
     # ---------------------------------------------------------------- edges and paths
@@ -160,16 +168,48 @@ class CollisionChecker:
         parts = [path[:1]] + [self.edge_samples(path[i], path[i + 1], step_m=step_m) for i in range(len(path) - 1)]
         return np.concatenate(parts)
 
-    def path_free(self, path: np.ndarray) -> bool:
-        """Every waypoint and every edge of a piecewise-linear joint path, in one or two calls.
+    def param_samples(self, path: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """Samples of a polyline and their path parameter u (m): the cumulative displacement bound, so
+        that no robot point moves more than |u_i - u_j| between samples i and j."""
+        path = np.asarray(path, float)
+        d = rm.displacement_bound_m(np.diff(path, axis=0))
+        n = np.maximum(1, np.ceil(d / step_m).astype(int))
+        u0 = np.concatenate([[0.0], np.cumsum(d)])
+        qs, us = [path[:1]], [np.zeros(1)]
+        for i in range(len(path) - 1):
+            t = np.arange(1, n[i] + 1) / n[i]
+            qs.append(path[i] + t[:, None] * (path[i + 1] - path[i]))
+            us.append(u0[i] + t * d[i])
+        return np.concatenate(qs), np.concatenate(us)
 
-        First at the coarse margin with sparse samples (certifies paths far from obstacles), then,
-        only if that fails, at the fine margin with dense samples.
+    def path_free(self, path: np.ndarray) -> bool:
+        """Every point of a piecewise-linear joint path keeps ``validator_margin_m`` from the obstacles.
+
+        Two levels: sparse samples at the coarse margin (each free one certifies the path within half a
+        coarse step of it), then dense samples at the fine margin only where the coarse level did not
+        certify (within half a fine step of an uncertified point).
         """
         path = np.asarray(path, float)
-        if self.batch_free(self.path_samples(path, self.config.coarse_step_m), coarse=True):
+        if not (np.all(path >= LOWER) and np.all(path <= UPPER)):
+            return False
+        cfg = self.config
+        qc, uc = self.param_samples(path, cfg.coarse_step_m)
+        self.n_checks += len(qc)
+        t0 = time.perf_counter()
+        hit_c = np.asarray(pin.computeCollisionsInParallel(1, self.coarse_pool, np.asfortranarray(qc.T), True, False),
+                           dtype=bool)
+        self.check_time_s += time.perf_counter() - t0
+        if not hit_c.any():
             return True
-        return self.batch_free(self.path_samples(path))
+        qf, uf = self.param_samples(path, cfg.step_m)
+        free_u = uc[~hit_c]
+        if len(free_u):
+            j = np.clip(np.searchsorted(free_u, uf), 1, len(free_u)) - 1
+            near = np.minimum(np.abs(uf - free_u[j]), np.abs(uf - free_u[np.minimum(j + 1, len(free_u) - 1)]))
+            need = near > (cfg.coarse_step_m - cfg.step_m) / 2.0
+        else:
+            need = np.ones(len(uf), dtype=bool)
+        return self.batch_free(qf[need]) if need.any() else True
 
     def edge_free(self, qa: np.ndarray, qb: np.ndarray) -> bool:
         """Is the straight joint-space edge qa -> qb free (both ends included)?"""
@@ -177,31 +217,37 @@ class CollisionChecker:
 
 
 def apple_occupancy(scene: PlanningScene, target_apple_id: int | None) -> np.ndarray:
-    """Voxel centres covering every non-target apple sphere and petiole (a superset: a voxel is kept
-    when its centre is within radius + half the voxel diagonal)."""
-    res = scene.config.resolution_m
-    grow = res * np.sqrt(3.0) / 2.0
+    """Centres of the voxels (``apple_resolution_m``) that intersect a non-target apple sphere (exact
+    voxel-vs-sphere test) or may intersect its petiole (centre within radius + half a voxel diagonal).
+    Duplicates between apples are harmless to the octree."""
+    parts = [single_apple_occupancy(scene, aid) for aid in scene.apples if aid != target_apple_id]
+    return np.concatenate(parts) if parts else np.zeros((0, 3))
+
+
+def single_apple_occupancy(scene: PlanningScene, apple_id: int) -> np.ndarray:
+    cache = scene.cache.setdefault("apple_voxels", {})
+    if apple_id in cache:
+        return cache[apple_id]
+    a = scene.apples[apple_id]
+    res = scene.config.apple_resolution_m
     out = []
-    for a in scene.apples.values():
-        if a.apple_id == target_apple_id:
-            continue
-        r = a.radius_m + grow
-        lo = np.floor((a.centre_base_m - r) / res).astype(int)
-        hi = np.floor((a.centre_base_m + r) / res).astype(int)
+    for p0, p1, r in ((a.centre_base_m, a.centre_base_m, a.radius_m),
+                      (a.petiole_p0_base_m, a.petiole_p1_base_m, scene.config.petiole_radius_m)):
+        lo = np.floor((np.minimum(p0, p1) - r) / res).astype(int) - 1
+        hi = np.floor((np.maximum(p0, p1) + r) / res).astype(int) + 1
         g = np.stack(np.meshgrid(*[np.arange(lo[k], hi[k] + 1) for k in range(3)], indexing="ij"), -1).reshape(-1, 3)
         c = (g + 0.5) * res
-        out.append(c[np.linalg.norm(c - a.centre_base_m, axis=1) <= r])
-        n = max(2, int(np.ceil(np.linalg.norm(a.petiole_p1_base_m - a.petiole_p0_base_m) / (res / 2))))
-        seg = a.petiole_p0_base_m + np.linspace(0, 1, n)[:, None] * (a.petiole_p1_base_m - a.petiole_p0_base_m)
-        rp = scene.config.petiole_radius_m + grow
-        offs = np.stack(np.meshgrid(*[np.arange(-2, 3)] * 3, indexing="ij"), -1).reshape(-1, 3)
-        cand = ((np.floor(seg / res).astype(int)[:, None, :] + offs[None]).reshape(-1, 3) + 0.5) * res
-        cand = np.unique(cand, axis=0)
-        v = a.petiole_p1_base_m - a.petiole_p0_base_m
-        t = np.clip((cand - a.petiole_p0_base_m) @ v / (v @ v), 0.0, 1.0)
-        dist = np.linalg.norm(cand - (a.petiole_p0_base_m + t[:, None] * v), axis=1)
-        out.append(cand[dist <= rp])
-    return np.unique(np.concatenate(out), axis=0) if out else np.zeros((0, 3))
+        v = p1 - p0
+        vv = float(v @ v)
+        t = np.clip((c - p0) @ v / vv, 0.0, 1.0) if vv > 0 else np.zeros(len(c))
+        nearest_axis = p0 + t[:, None] * v
+        if vv > 0:  # capsule: centre within r + half a voxel diagonal (a superset)
+            out.append(c[np.linalg.norm(c - nearest_axis, axis=1) <= r + res * np.sqrt(3.0) / 2])
+        else:  # sphere: the voxel box's closest point to the centre is inside (exact)
+            closest = np.clip(nearest_axis, c - res / 2, c + res / 2)
+            out.append(c[np.linalg.norm(closest - nearest_axis, axis=1) <= r])
+    cache[apple_id] = np.concatenate(out)
+    return cache[apple_id]
 
 
 _BOX_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
@@ -211,7 +257,10 @@ _BOX_TRIANGLES = np.array([
 
 
 def static_cell_mesh(scene: PlanningScene) -> coal.BVHModelOBBRSS:
-    """The cell's fixed boxes (platform, ground, collection box) as one triangle BVH, in base_link."""
+    """The cell's fixed boxes (platform, ground, collection box) as one triangle BVH, in base_link.
+
+    A triangle mesh reports only surface contact; a robot shape cannot get inside one of these boxes
+    without crossing a face between two samples spaced by the edge step (the boxes are larger)."""
     T = np.linalg.inv(np.asarray(scene.config.base_pose_world))
     verts, tris = [], []
     for k, box in enumerate(scene.config.static_boxes):

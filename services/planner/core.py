@@ -11,7 +11,6 @@ import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from pomona.common import frames
 from pomona.common import robot_description as rd
 from pomona.common.messages import JointTrajectory, PlanError, PlanRequest
@@ -21,6 +20,7 @@ from pomona.services.planner.checker import CheckerConfig, CollisionChecker
 from pomona.services.planner.goals import (
     IkSolver,
     IkTarget,
+    approach_axes,
     default_seeds,
     out_of_reach,
     pregrasp_target,
@@ -35,6 +35,7 @@ from pomona.services.planner.validator import TrajectoryValidator
 @dataclass(frozen=True)
 class PlannerConfig:
     backoff_m: float = 0.10  # pre-grasp distance from the grasp along -approach
+    approach_cone_deg: float = 30.0  # if the given approach axis fails, try axes tilted up to this
     n_ik_random_seeds: int = 12
     simplify: bool = True  # OMPL simplifySolution + our shortcut (off for the thesis baseline)
     direct_first: bool = True  # try the straight joint-space edge before calling OMPL
@@ -109,9 +110,31 @@ class Planner:
                                                         self.config.validator_resolution_m)
         return self._validators[key]
 
+    def prepare(self, apple_ids: list[int] | None = None) -> float:
+        """Build the checkers and validators for the apples in reach (target, and target held) ahead of
+        the queries; returns the time it took (ms). Planning works without it (they are built lazily)."""
+        t0 = time.perf_counter()
+        ids = list(self.scene.apples) if apple_ids is None else apple_ids
+        self.checker(None)
+        for aid in ids:
+            a = self.scene.apples[aid]
+            g = IkTarget(a.centre_base_m, a.approach_base)
+            if out_of_reach(g, margin_m=0.1):
+                continue
+            self.checker(aid)
+            self.checker(aid, round(a.radius_m, 4))
+            if self.config.validate:
+                self.validator(aid)
+                self.validator(aid, round(a.radius_m, 4))
+        return (time.perf_counter() - t0) * 1e3
+
     @property
     def n_checks(self) -> int:
         return sum(c.n_checks for c in self._checkers.values())
+
+    @property
+    def check_time_s(self) -> float:
+        return sum(c.check_time_s for c in self._checkers.values())
 
     # ------------------------------------------------------------------ the free-space move
     def _free_path(self, checker: CollisionChecker, q0: np.ndarray, q1: np.ndarray, problem: PlanProblem,
@@ -138,7 +161,7 @@ class Planner:
         if problem.config.timing == "trapezoid" or len(path) == 2:
             return timing.time_linear(path, s, label)
         traj = timing.time_toppra(path, s, label)
-        if traj is not None and not timing.check_limits(traj, s) and checker.path_free(traj.positions_rad):
+        if traj is not None and checker.path_free(traj.positions_rad):
             return traj
         info["toppra_rejected"] = info.get("toppra_rejected", 0) + 1
         return timing.time_linear(path, s, label)
@@ -218,46 +241,62 @@ class Planner:
                      info: dict[str, float], deadline: float) -> list[tuple[str, CollisionChecker, np.ndarray]]:
         cfg, req = problem.config, problem.request
         apple = self.scene.apples[req.apple_id]
-        grasp = IkTarget(apple.centre_base_m, apple.approach_base / np.linalg.norm(apple.approach_base))
-        pre = pregrasp_target(grasp, cfg.backoff_m)
-        if out_of_reach(grasp) or out_of_reach(pre):
-            raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id} is out of reach", problem)
-        sols = solve_many(self.ik, pre, seeds)
-        if not sols:
-            raise PlanFailure(PlanError.NO_IK, f"no IK for the pre-grasp of apple {apple.apple_id}", problem)
         held_chk = self.checker(apple.apple_id, round(apple.radius_m, 4))
-        cands, n_coll = [], 0
-        for q_pre in sols:
-            if chk.in_collision(q_pre):
-                n_coll += 1
-                continue
-            line = straight_line(self.ik, q_pre, pre, grasp)
-            if line is None:
-                continue
-            if not chk.path_free(line):
-                n_coll += 1
-                info["approach_collides"] = info.get("approach_collides", 0) + 1
-                continue
-            if not held_chk.path_free(line[::-1]):
-                n_coll += 1
-                info["retreat_collides"] = info.get("retreat_collides", 0) + 1
-                continue
-            cands.append((q_pre, line))
-        if not cands:
-            if n_coll:
-                raise PlanFailure(PlanError.GOAL_IN_COLLISION,
-                                  f"apple {apple.apple_id}: every pre-grasp/approach/retreat ({n_coll}) collides "
-                                  f"({ {k: v for k, v in info.items() if 'collides' in k} })", problem)
-            raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id}: no IK along the approach line", problem)
         vmax = rd.velocity_limits_rad_s()
-        cands.sort(key=lambda c: float(np.max(np.abs(c[0] - q0) / vmax)) + 0.01 * leaf_cost(self.scene, c[1]))
+        n_ik = n_coll = 0
         last: PlanFailure | None = None
-        for q_pre, line in cands[:3]:
-            try:
-                path = self._free_path(chk, q0, q_pre, problem, info, deadline)
-            except PlanFailure as exc:
-                last = exc
+        rng = np.random.default_rng(zlib.crc32(req.request_id.encode()) + 1)
+        found: list[np.ndarray] = []
+        for k, axis in enumerate(approach_axes(apple.approach_base, cfg.approach_cone_deg)):
+            if k == 9 and n_ik == 0:
+                break  # nothing within the first ring of tilts: give up early
+            if k > 0:  # tilted axes: start from what converged before, plus a few fresh seeds
+                seeds = [*found[-4:], q0, *default_seeds(q0, rng, 3)[1:]]
+            if time.perf_counter() > deadline:
+                raise PlanFailure(PlanError.TIMEOUT, f"apple {apple.apple_id}: out of time choosing an approach",
+                                  problem)
+            grasp = IkTarget(apple.centre_base_m, axis)
+            pre = pregrasp_target(grasp, cfg.backoff_m)
+            if out_of_reach(grasp) or out_of_reach(pre):
                 continue
-            return [("to_pregrasp", chk, path), ("approach", chk, line), ("retreat", held_chk, line[::-1].copy())]
-        assert last is not None
-        raise last
+            sols = solve_many(self.ik, pre, seeds)
+            n_ik += len(sols)
+            cands = []
+            for q_pre in sols:
+                if chk.in_collision(q_pre):
+                    n_coll += 1
+                    continue
+                line = straight_line(self.ik, q_pre, pre, grasp)
+                if line is None:
+                    continue
+                if not chk.path_free(line):
+                    n_coll += 1
+                    info["approach_collides"] = info.get("approach_collides", 0) + 1
+                    continue
+                if not held_chk.path_free(line[::-1]):
+                    n_coll += 1
+                    info["retreat_collides"] = info.get("retreat_collides", 0) + 1
+                    continue
+                cands.append((q_pre, line))
+            found += sols
+            cands.sort(key=lambda c: float(np.max(np.abs(c[0] - q0) / vmax)) + 0.01 * leaf_cost(self.scene, c[1]))
+            for q_pre, line in cands[:3]:
+                try:
+                    path = self._free_path(chk, q0, q_pre, problem, info, deadline)
+                except PlanFailure as exc:
+                    last = exc
+                    continue
+                info["approach_tilt_deg"] = float(np.degrees(np.arccos(np.clip(
+                    axis @ apple.approach_base / np.linalg.norm(apple.approach_base), -1, 1))))
+                return [("to_pregrasp", chk, path), ("approach", chk, line),
+                        ("retreat", held_chk, line[::-1].copy())]
+        if last is not None:
+            raise last
+        if n_coll:
+            raise PlanFailure(PlanError.GOAL_IN_COLLISION,
+                              f"apple {apple.apple_id}: every pre-grasp/approach/retreat ({n_coll}) collides "
+                              f"({ {k: v for k, v in info.items() if 'collides' in k} })", problem)
+        if n_ik == 0:
+            raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id}: no IK for any pre-grasp "
+                              f"within {cfg.approach_cone_deg:g} deg of the approach axis", problem)
+        raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id}: no IK along the approach line", problem)

@@ -13,7 +13,6 @@ from functools import lru_cache
 
 import numpy as np
 import pinocchio as pin
-
 from pomona.common import robot as robot_lib
 from pomona.common import robot_description as rd
 
@@ -51,15 +50,18 @@ class IkSolver:
         q = np.clip(np.asarray(seed, float).copy(), LOWER, UPPER)
         z_des = target.approach_base / np.linalg.norm(target.approach_base)
         lam2 = 1e-4
-        for _ in range(max_iter or self.max_iter):
+        for it in range(max_iter or self.max_iter):
             pin.computeJointJacobians(self.model, self.data, q)
             pin.updateFramePlacements(self.model, self.data)
             oMf = self.data.oMf[self.fid]
             z = oMf.rotation[:, 2]
             e_pos = target.position_base_m - oMf.translation
             e_rot = np.cross(z, z_des)
-            if np.linalg.norm(e_pos) < self.tol_m and np.linalg.norm(e_rot) < self.tol_rad and z @ z_des > 0:
+            err = float(np.linalg.norm(e_pos))
+            if err < self.tol_m and np.linalg.norm(e_rot) < self.tol_rad and z @ z_des > 0:
                 return q
+            if it == 25 and err > 0.05:  # not converging from this seed (stuck at a limit or out of reach)
+                return None
             if z @ z_des < 0:  # pointing away: push hard on an arbitrary perpendicular axis
                 e_rot = np.cross(z, z_des) + np.cross(z, np.cross(z, np.array([1.0, 0.3, 0.1])))
             J = pin.getFrameJacobian(self.model, self.data, self.fid, pin.LOCAL_WORLD_ALIGNED)
@@ -96,6 +98,24 @@ def solve_many(solver: IkSolver, target: IkTarget, seeds: list[np.ndarray], dedu
         q = solver.solve(target, s)
         if q is not None and all(np.max(np.abs(q - o)) > dedupe_rad for o in out):
             out.append(q)
+    return out
+
+
+def approach_axes(axis: np.ndarray, cone_deg: float, steps: int = 2) -> list[np.ndarray]:
+    """``axis`` first, then axes tilted from it by up to ``cone_deg`` (up/down, left/right, diagonals),
+    nearest first."""
+    a = axis / np.linalg.norm(axis)
+    side = np.cross(a, [0.0, 0.0, 1.0])
+    side = side / np.linalg.norm(side) if np.linalg.norm(side) > 1e-6 else np.array([1.0, 0.0, 0.0])
+    up = np.cross(side, a)
+    out = [a]
+    for k in range(1, steps + 1):
+        ang = np.radians(cone_deg) * k / steps
+        for dx, dy in ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1)):
+            d = np.array([dx, dy], float)
+            d /= np.linalg.norm(d)
+            v = np.cos(ang) * a + np.sin(ang) * (d[0] * side + d[1] * up)
+            out.append(v / np.linalg.norm(v))
     return out
 
 

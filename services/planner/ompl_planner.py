@@ -15,7 +15,6 @@ import numpy as np
 from ompl import base as ob
 from ompl import geometric as og
 from ompl import util as ou
-
 from pomona.common import robot_description as rd
 from pomona.services.planner.checker import CollisionChecker
 
@@ -67,12 +66,12 @@ def plan_joint_path(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.n
                     timeout_s: float = 1.0, simplify: bool = True, seed: int = 0, problem: object = None
                     ) -> OmplResult:
     global _LOG_SET
-    if not _LOG_SET:
+    if not _LOG_SET:  # OMPL's RNG can be seeded only before its first use in the process
         ou.setLogLevel(ou.LOG_ERROR)
+        ou.RNG.setSeed(seed + 1)
         _LOG_SET = True
     if planner not in PLANNERS:
         raise ValueError(f"unknown planner {planner!r}; expected one of {sorted(PLANNERS)}")
-    ou.RNG.setSeed(seed + 1)
     space = ob.RealVectorStateSpace(6)
     bounds = ob.RealVectorBounds(6)
     for i in range(6):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+
 def _rot_z_to(v: np.ndarray) -> np.ndarray:
     """A rotation whose z axis is along ``v``."""
     z = v / np.linalg.norm(v)

@@ -13,7 +13,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from pomona.common import frames
 from pomona.common.messages import AppleList, LabeledPointCloud, PixelClass, PlanningSceneSummary
 
@@ -78,7 +77,10 @@ class SceneConfig:
     box_drop_world_m: tuple[float, float, float] = (-0.30, -0.25, 0.80)  # tool_frame above the box, z down
     petiole_length_m: float = 0.035
     petiole_radius_m: float = 0.004
-    target_clear_margin_m: float = 0.01  # hard voxels this close to the target apple's surface are dropped
+    # hard voxels this close to the target apple's surface are dropped (perception noise on its rim, and
+    # the held apple starts its retreat touching its own petiole): >= pad + half a voxel diagonal
+    target_clear_margin_m: float = 0.02
+    apple_resolution_m: float = 0.005  # voxel size of the non-target apple spheres and petioles
 
     def __post_init__(self) -> None:
         if not 0.001 <= self.resolution_m <= 0.1:
@@ -110,6 +112,7 @@ class PlanningScene:
     soft_grid: np.ndarray  # bool (nx, ny, nz) leaf occupancy at soft_resolution_m
     apples: dict[int, AppleObstacle]
     build_ms: float
+    cache: dict = field(default_factory=dict, compare=False, repr=False)  # derived data (voxelised apples)
 
     @property
     def n_hard_voxels(self) -> int:

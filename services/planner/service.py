@@ -21,7 +21,6 @@ import threading
 import time
 
 import numpy as np
-
 from pomona.common.keys import KeySpace
 from pomona.common.messages import (
     AppleList,
@@ -85,11 +84,14 @@ class PlannerService:
             except SceneError as exc:
                 log.warning("scene update rejected: %s", exc)
                 continue
+            planner = Planner(scene, self.planner_config)
+            prep_ms = planner.prepare()  # checkers/validators per apple in reach, before the queries come
             with self._plan_lock:
-                self.planner = Planner(scene, self.planner_config)
+                self.planner = planner
             self._scene_pub.put(scene.summary())
-            log.info("scene seq %d: %d hard voxels, %d leaf voxels, %d apples, %.1f ms", scene.cloud_seq,
-                     scene.n_hard_voxels, scene.n_soft_voxels, len(scene.apples), scene.build_ms)
+            log.info("scene seq %d: %d hard voxels, %d leaf voxels, %d apples, built in %.1f ms, prepared in %.1f ms",
+                     scene.cloud_seq, scene.n_hard_voxels, scene.n_soft_voxels, len(scene.apples), scene.build_ms,
+                     prep_ms)
 
     def handle(self, req: PlanRequest) -> PlanReply:
         t0 = time.perf_counter()

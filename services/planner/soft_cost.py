@@ -10,7 +10,6 @@ from functools import lru_cache
 
 import numpy as np
 import pinocchio as pin
-
 from pomona.common import robot as robot_lib
 from pomona.services.planner.scene import PlanningScene
 

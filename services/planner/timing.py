@@ -14,7 +14,9 @@ acceleration scaling factors, both 0.8 in the thesis).
 from __future__ import annotations
 
 import numpy as np
-
+import toppra as ta
+import toppra.algorithm as algo
+import toppra.constraint as constraint
 from pomona.common import robot_description as rd
 from pomona.common.messages import ARM_JOINT_NAMES, JointTrajectory
 
@@ -86,14 +88,24 @@ def time_linear(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 
 
 
 def time_toppra(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 0.02,
-                gridpoints: int = 80) -> JointTrajectory | None:
-    """TOPP-RA along a cubic spline through ``path`` (chord-length parameter); None if it fails."""
-    import toppra as ta
-    import toppra.algorithm as algo
-    import toppra.constraint as constraint
+                gridpoints: int = 80, margins: tuple[float, ...] = (0.97, 0.9, 0.8)) -> JointTrajectory | None:
+    """TOPP-RA along a cubic spline through ``path`` (chord-length parameter); None if it fails.
 
+    TOPP-RA enforces the limits at its grid points only; between them the spline's curvature can
+    exceed them slightly, so the limits are tightened by ``margins`` in turn until the sampled
+    trajectory passes :func:`check_limits` (finite differences at ``dt_s``)."""
+    for m in margins:
+        traj = _toppra_once(path, speed_scale, label, dt_s, gridpoints, m)
+        if traj is not None and not check_limits(traj, speed_scale):
+            return traj
+    return None
+
+
+def _toppra_once(path: np.ndarray, speed_scale: float, label: str, dt_s: float, gridpoints: int,
+                 margin: float) -> JointTrajectory | None:
     ta.setup_logging("ERROR")
     v, a = limits(speed_scale)
+    v, a = v * margin, a * margin
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
     keep = np.concatenate([[True], np.diff(s) > 1e-9])
     path, s = path[keep], s[keep]

@@ -1,11 +1,11 @@
-"""An independent check of a final trajectory with python-fcl.
+"""An independent check of a final trajectory, with python-fcl and a KD-tree of the raw hard points.
 
 Shares no code with ``checker.py`` (nor with ``common/robot.py``, which the checker uses): its own
-forward kinematics in numpy straight from ``common/robot_description``'s numbers, its own fcl shapes
-(unpadded), its own voxelisation of the raw hard points, exact apple spheres and petiole cylinders,
-and the cell's boxes. It samples the trajectory so that no robot point moves more than
-``resolution_m`` between samples (the same kind of Lipschitz bound, with its own constants), at the
-trajectory's own (timed) positions. Self-collision is left to the checker.
+forward kinematics in numpy straight from ``common/robot_description``'s numbers, its own unpadded
+shapes, the raw hard points instead of the checker's voxels (a point inside a robot shape is a hit),
+exact fcl apple spheres, petiole cylinders and cell boxes. It samples the timed trajectory itself,
+refined so that no robot point moves more than ``resolution_m`` (4 mm) between samples (a Lipschitz
+bound with its own constants). Self-collision is left to the checker.
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import fcl
 import numpy as np
-
 from pomona.common import robot_description as rd
 from pomona.common.messages import JointTrajectory
 from pomona.services.planner.scene import PlanningScene
@@ -54,7 +53,8 @@ def link_poses(q: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
-def _robot_shapes() -> list[tuple[str, fcl.CollisionGeometry, np.ndarray]]:
+def _robot_shapes() -> list[tuple[str, fcl.CollisionGeometry, np.ndarray, np.ndarray]]:
+    """(link, fcl geometry, T_link_shape, size): capsule size (radius, half length), box half extents."""
     shapes = []
     for c in rd.CAPSULES:
         p0, p1 = np.array(c.p0), np.array(c.p1)
@@ -63,17 +63,21 @@ def _robot_shapes() -> list[tuple[str, fcl.CollisionGeometry, np.ndarray]]:
         x = np.cross([0.0, 0.0, 1.0] if abs(z[2]) < 0.9 else [1.0, 0.0, 0.0], z)
         x /= np.linalg.norm(x)
         R = np.column_stack([x, np.cross(z, x), z])
-        shapes.append((c.link, fcl.Capsule(c.radius_m, float(np.linalg.norm(d))), _tf(R, (p0 + p1) / 2)))
+        L = float(np.linalg.norm(d))
+        shapes.append((c.link, fcl.Capsule(c.radius_m, L), _tf(R, (p0 + p1) / 2), np.array([c.radius_m, L / 2])))
     b = rd.GRIPPER_BODY_BOX
-    shapes.append((b.link, fcl.Box(*(2 * np.array(b.half_extents))), _tf(_rpy(*b.rpy), b.centre)))
+    shapes.append((b.link, fcl.Box(*(2 * np.array(b.half_extents))), _tf(_rpy(*b.rpy), b.centre),
+                   np.array(b.half_extents)))
     cb = rd.CAMERA_BOX
-    shapes.append(("camera_link", fcl.Box(*(2 * np.array(cb.half_extents))), _tf(np.eye(3), cb.centre)))
+    shapes.append(("camera_link", fcl.Box(*(2 * np.array(cb.half_extents))), _tf(np.eye(3), cb.centre),
+                   np.array(cb.half_extents)))
     # open fingers: from the finger roots (inside) to the open envelope, body top to fingertips
     z0, z1 = rd.FINGER_Z_RANGE_M
     y_in, y_out = rd.FINGER_ROOT_Y_M - rd.FINGER_HALF_THICKNESS_M, 0.0925
     for sgn in (1.0, -1.0):
-        shapes.append(("gripper_base_link", fcl.Box(2 * rd.FINGER_HALF_THICKNESS_M, y_out - y_in, z1 - z0),
-                       _tf(np.eye(3), (0.0, sgn * (y_in + y_out) / 2, (z0 + z1) / 2))))
+        half = np.array([rd.FINGER_HALF_THICKNESS_M, (y_out - y_in) / 2, (z1 - z0) / 2])
+        shapes.append(("gripper_base_link", fcl.Box(*(2 * half)),
+                       _tf(np.eye(3), (0.0, sgn * (y_in + y_out) / 2, (z0 + z1) / 2)), half))
     return shapes
 
 
@@ -85,84 +89,173 @@ class ValidationResult:
     hit: str = ""
 
 
+def batched_link_poses(qs: np.ndarray) -> dict[str, np.ndarray]:
+    """``link_poses`` for many configurations at once: (n, 4, 4) per frame."""
+    n = len(qs)
+    T = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+    out = {"base_link": T.copy()}
+    for k, (j, origin) in enumerate(zip(rd.ARM_JOINTS, _JOINT_ORIGINS, strict=True)):
+        c, s = np.cos(qs[:, k]), np.sin(qs[:, k])
+        Rz = np.zeros((n, 4, 4))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1] = c, -s, s, c
+        Rz[:, 2, 2] = Rz[:, 3, 3] = 1.0
+        T = T @ origin @ Rz
+        out[j.child] = T
+    for name, (parent, Tf) in _FIXED.items():
+        out[name] = out[parent] @ Tf
+    return out
+
+
+@dataclass(frozen=True)
+class _Shape:
+    link: str
+    kind: str  # capsule | box | sphere
+    size: np.ndarray  # capsule (radius, half_length); box half extents; sphere (radius,)
+    T_local: np.ndarray
+    fcl_geom: fcl.CollisionGeometry
+
+
+def _validator_shapes(attached_radius_m: float) -> list[_Shape]:
+    out = []
+    for link, geom, T, size in _robot_shapes():
+        out.append(_Shape(link, "capsule" if isinstance(geom, fcl.Capsule) else "box", size, T, geom))
+    if attached_radius_m > 0:
+        out.append(_Shape("tool_frame", "sphere", np.array([attached_radius_m]), np.eye(4),
+                          fcl.Sphere(attached_radius_m)))
+    return out
+
+
 class TrajectoryValidator:
-    """Built once per (scene, target apple, held apple); checks any number of trajectories."""
+    """Built once per (scene, target apple, held apple); checks any number of trajectories.
+
+    Obstacles: the raw hard points (a KD-tree; a hit is a point inside a robot shape), exact fcl
+    spheres and cylinders for the other apples and petioles, fcl boxes for the cell. Robot shapes are
+    unpadded. All samples of a trajectory are posed at once (batched FK); fcl's exact test runs only on
+    (sample, shape, object) triples whose bounding boxes overlap.
+    """
 
     def __init__(self, scene: PlanningScene, target_apple_id: int | None = None, attached_radius_m: float = 0.0,
                  resolution_m: float = 0.004) -> None:
+        from scipy.spatial import cKDTree
+
         self.resolution_m = resolution_m
-        res = scene.config.resolution_m
-        pts = scene.hard_points_excluding(target_apple_id)
-        keys = np.unique(np.floor(pts / res).astype(np.int64), axis=0) if len(pts) else np.zeros((0, 3), int)
-        objs, self._names = [], []
-        box = fcl.Box(res, res, res)
-        for k in keys:
-            objs.append(fcl.CollisionObject(box, fcl.Transform((k + 0.5) * res)))
-            self._names.append("hard_voxel")
+        self.points = scene.hard_points_excluding(target_apple_id)
+        self.tree = cKDTree(self.points) if len(self.points) else None
+        prims: list[tuple[str, fcl.CollisionObject, np.ndarray, np.ndarray, bool]] = []  # name, obj, lo, hi, cell
         for a in scene.apples.values():
             if a.apple_id == target_apple_id:
                 continue
-            objs.append(fcl.CollisionObject(fcl.Sphere(a.radius_m), fcl.Transform(a.centre_base_m)))
-            self._names.append(f"apple_{a.apple_id}")
+            r = a.radius_m
+            prims.append((f"apple_{a.apple_id}", fcl.CollisionObject(fcl.Sphere(r), fcl.Transform(a.centre_base_m)),
+                          a.centre_base_m - r, a.centre_base_m + r, False))
             d = a.petiole_p1_base_m - a.petiole_p0_base_m
             z = d / np.linalg.norm(d)
             x = np.cross([1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0], z)
             x /= np.linalg.norm(x)
             R = np.column_stack([x, np.cross(z, x), z])
-            objs.append(fcl.CollisionObject(fcl.Cylinder(scene.config.petiole_radius_m, float(np.linalg.norm(d))),
-                                            fcl.Transform(R, (a.petiole_p0_base_m + a.petiole_p1_base_m) / 2)))
-            self._names.append(f"petiole_{a.apple_id}")
+            rp = scene.config.petiole_radius_m
+            lo = np.minimum(a.petiole_p0_base_m, a.petiole_p1_base_m) - rp
+            hi = np.maximum(a.petiole_p0_base_m, a.petiole_p1_base_m) + rp
+            prims.append((f"petiole_{a.apple_id}", fcl.CollisionObject(
+                fcl.Cylinder(rp, float(np.linalg.norm(d))),
+                fcl.Transform(R, (a.petiole_p0_base_m + a.petiole_p1_base_m) / 2)), lo, hi, False))
         T_base_world = np.linalg.inv(np.asarray(scene.config.base_pose_world))
         for b in scene.config.static_boxes:
             c = T_base_world[:3, :3] @ np.array(b.centre_world_m) + T_base_world[:3, 3]
-            objs.append(fcl.CollisionObject(fcl.Box(*(2 * np.array(b.half_extents_m))),
-                                            fcl.Transform(T_base_world[:3, :3], c)))
-            self._names.append(b.name)
-        self._env = fcl.DynamicAABBTreeCollisionManager()
-        self._env.registerObjects(objs)
-        self._env.setup()
-        # base_link and shoulder_link sit on the platform: they are checked against everything else
-        cell = {b.name for b in scene.config.static_boxes}
-        self._env_no_cell = fcl.DynamicAABBTreeCollisionManager()
-        self._env_no_cell.registerObjects([o for o, n in zip(objs, self._names, strict=True) if n not in cell])
-        self._env_no_cell.setup()
-        self._robot = _robot_shapes()
-        if attached_radius_m > 0:
-            self._robot.append(("tool_frame", fcl.Sphere(attached_radius_m), np.eye(4)))
-        self._robot_objs = [fcl.CollisionObject(g, fcl.Transform()) for _, g, _ in self._robot]
-        self._fixed_links = ("base_link", "shoulder_link")
-
-    def _config_hits(self, q: np.ndarray) -> str:
-        poses = link_poses(q)
-        for (link, _, T_local), obj in zip(self._robot, self._robot_objs, strict=True):
-            T = poses[link] @ T_local
-            obj.setTransform(fcl.Transform(T[:3, :3], T[:3, 3]))
-            data = fcl.CollisionData(request=fcl.CollisionRequest(num_max_contacts=1))
-            env = self._env_no_cell if link in self._fixed_links else self._env
-            env.collide(obj, data, fcl.defaultCollisionCallback)
-            if data.result.is_collision:
-                return f"{link}~environment"
-        return ""
+            ext = np.abs(T_base_world[:3, :3]) @ np.array(b.half_extents_m)
+            prims.append((b.name, fcl.CollisionObject(fcl.Box(*(2 * np.array(b.half_extents_m))),
+                                                      fcl.Transform(T_base_world[:3, :3], c)), c - ext, c + ext, True))
+        self.prims = prims
+        self.prim_lo = np.array([p[2] for p in prims]).reshape(-1, 3)
+        self.prim_hi = np.array([p[3] for p in prims]).reshape(-1, 3)
+        self.prim_cell = np.array([p[4] for p in prims], dtype=bool)
+        self.shapes = _validator_shapes(attached_radius_m)
 
     def samples(self, traj: JointTrajectory) -> tuple[np.ndarray, np.ndarray]:
         """The trajectory's own points, refined by linear interpolation to the resolution bound."""
-        ts, qs = [traj.times_s[0]], [traj.positions_rad[0]]
-        for i in range(len(traj.times_s) - 1):
-            d = float(np.abs(traj.positions_rad[i + 1] - traj.positions_rad[i]) @ _REACH_M_PER_RAD)
-            n = max(1, int(np.ceil(d / self.resolution_m)))
-            for k in range(1, n + 1):
-                t = k / n
-                ts.append(traj.times_s[i] + t * (traj.times_s[i + 1] - traj.times_s[i]))
-                qs.append(traj.positions_rad[i] + t * (traj.positions_rad[i + 1] - traj.positions_rad[i]))
-        return np.array(ts), np.array(qs)
+        P, t = traj.positions_rad, traj.times_s
+        d = np.abs(np.diff(P, axis=0)) @ _REACH_M_PER_RAD
+        n = np.maximum(1, np.ceil(d / self.resolution_m).astype(int))
+        ts, qs = [t[:1]], [P[:1]]
+        for i in range(len(P) - 1):
+            f = np.arange(1, n[i] + 1) / n[i]
+            ts.append(t[i] + f * (t[i + 1] - t[i]))
+            qs.append(P[i] + f[:, None] * (P[i + 1] - P[i]))
+        return np.concatenate(ts), np.concatenate(qs)
+
+    def hits(self, qs: np.ndarray) -> list[tuple[int, str]]:
+        """(sample index, what) for every colliding sample found (one per shape and obstacle kind)."""
+        poses = batched_link_poses(qs)
+        found: list[tuple[int, str]] = []
+        for sh in self.shapes:
+            T = poses[sh.link] @ sh.T_local
+            c, R = T[:, :3, 3], T[:, :3, :3]
+            if sh.kind == "capsule":
+                r, h = sh.size
+                a, b = c - h * R[:, :, 2], c + h * R[:, :, 2]
+                bound, ext = h + r, np.abs(R[:, :, 2]) * h + r
+            elif sh.kind == "box":
+                bound = float(np.linalg.norm(sh.size))
+                ext = np.einsum("nij,j->ni", np.abs(R), sh.size)
+            else:
+                bound = float(sh.size[0])
+                ext = np.full((len(qs), 3), bound)
+            if self.tree is not None:
+                # prefilter with covering spheres (capsule: spheres along the axis), in one KD-tree call
+                if sh.kind == "capsule":
+                    m = int(np.ceil(2 * h / r)) + 1
+                    f = np.linspace(0.0, 1.0, m)
+                    centres = a[:, None, :] + f[None, :, None] * (b - a)[:, None, :]
+                    rad = float(np.hypot(r, h / max(m - 1, 1)))
+                else:
+                    centres, rad = c[:, None, :], bound
+                dist, _ = self.tree.query(centres.reshape(-1, 3), distance_upper_bound=rad)
+                flagged = np.nonzero(np.any(dist.reshape(len(qs), -1) <= rad, axis=1))[0]
+                cand = self.tree.query_ball_point(c[flagged], bound) if len(flagged) else []
+                for i, idx in zip(flagged, cand, strict=True):
+                    if not idx:
+                        continue
+                    p = self.points[idx]
+                    if sh.kind == "capsule":
+                        v = b[i] - a[i]
+                        t = np.clip((p - a[i]) @ v / (v @ v), 0.0, 1.0)
+                        inside = np.linalg.norm(p - (a[i] + t[:, None] * v), axis=1) <= r
+                    elif sh.kind == "box":
+                        local = (p - c[i]) @ R[i]
+                        inside = np.all(np.abs(local) <= sh.size, axis=1)
+                    else:
+                        inside = np.linalg.norm(p - c[i], axis=1) <= bound
+                    if np.any(inside):
+                        found.append((i, f"{sh.link}~hard_point"))
+                        break
+            if not len(self.prims):
+                continue
+            lo, hi = c - ext, c + ext
+            overlap = np.all(lo[:, None, :] <= self.prim_hi[None], axis=2) & np.all(hi[:, None, :] >= self.prim_lo[None],
+                                                                                   axis=2)
+            if sh.link in ("base_link", "shoulder_link"):
+                overlap[:, self.prim_cell] = False  # they stand on the platform
+            obj = fcl.CollisionObject(sh.fcl_geom, fcl.Transform())
+            for i, k in zip(*np.nonzero(overlap), strict=True):
+                obj.setTransform(fcl.Transform(R[i], c[i]))
+                res = fcl.CollisionResult()
+                if fcl.collide(obj, self.prims[k][1], fcl.CollisionRequest(), res):
+                    found.append((int(i), f"{sh.link}~{self.prims[k][0]}"))
+                    break
+        return found
+
+    def config_hits(self, q: np.ndarray) -> str:
+        h = self.hits(np.asarray(q, float)[None, :])
+        return h[0][1] if h else ""
 
     def validate(self, traj: JointTrajectory) -> ValidationResult:
         ts, qs = self.samples(traj)
         lo, hi = rd.lower_limits_rad(), rd.upper_limits_rad()
-        for t, q in zip(ts, qs, strict=True):
-            if np.any(q < lo - 1e-9) or np.any(q > hi + 1e-9):
-                return ValidationResult(False, len(ts), float(t), "joint_limit")
-            hit = self._config_hits(q)
-            if hit:
-                return ValidationResult(False, len(ts), float(t), hit)
+        bad = np.nonzero(np.any((qs < lo - 1e-9) | (qs > hi + 1e-9), axis=1))[0]
+        if len(bad):
+            return ValidationResult(False, len(ts), float(ts[bad[0]]), "joint_limit")
+        h = self.hits(qs)
+        if h:
+            i, what = min(h)
+            return ValidationResult(False, len(ts), float(ts[i]), what)
         return ValidationResult(True, len(ts))

@@ -52,7 +52,7 @@ def split_trajectory(traj: JointTrajectory, chunk_s: float) -> list[JointTraject
             cuts.append(i)
     if cuts[-1] != len(t) - 1:
         cuts.append(len(t) - 1)
-    out = []
+    out: list[JointTrajectory] = []
     for a, b in itertools.pairwise(cuts):
         sl = slice(a, b + 1)
         out.append(JointTrajectory(label=f"{traj.label}[{len(out)}]", joint_names=list(traj.joint_names),
@@ -104,6 +104,7 @@ class SimDriver(ArmDriver):
     def execute(self, trajectory: JointTrajectory, should_stop: StopCheck) -> ExecutionResult:
         contacts: list[Contact] = []
         elapsed = 0.0
+        touching: set[tuple[str, str]] = set()  # contacts of the previous chunk
         for piece in split_trajectory(trajectory, self.chunk_s):
             reason = should_stop()
             if reason:
@@ -115,9 +116,13 @@ class SimDriver(ArmDriver):
                             self.timeout_s + piece.duration_s * max(self.time_factor, 0.0) * 2)
             except TransportError as exc:
                 raise DriverError(f"twin execute failed: {exc}") from exc
+            first_step_s = float(piece.times_s[1])  # the twin's first check is within the first interval
             for c in rep.contacts:
+                if c.time_s <= first_step_s + 1e-9 and (c.link, c.object_name) in touching:
+                    continue  # the same contact, going on across the chunk boundary
                 contacts.append(Contact(time_s=c.time_s + elapsed, link=c.link, object_name=c.object_name,
                                         object_class=c.object_class, hard=c.hard, depth_m=c.depth_m))
+            touching = {(c.link, c.object_name) for c in rep.contacts}
             elapsed += rep.sim_duration_s if rep.sim_duration_s > 0 else piece.duration_s
             with self._lock:
                 self._joints = np.asarray(rep.final_joints_rad, dtype=float)[:6].copy()

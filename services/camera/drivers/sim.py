@@ -44,7 +44,10 @@ class SimDriver(CameraDriver):
             reply = query(self.session, key, SimRequest(action="render"), SimRenderReply,
                           min(timeout_s, self.render_timeout_s))
         except QueryTimeout as exc:
-            raise FrameTimeout(f"sim driver: the twin did not answer {key} ({exc}); is `pomona sim "
+            waited_s = (now_ns() - t_send) * 1e-9
+            why = (f"no reply within {exc.timeout_s:.3g} s" if waited_s >= 0.9 * exc.timeout_s
+                   else "nothing answers that key")
+            raise FrameTimeout(f"sim driver: the twin did not answer {key} ({why}); is `pomona sim "
                                f"--robot-id {self.keyspace.robot_id}` running?") from None
         except TransportError as exc:
             raise CameraError(f"sim driver: render query failed: {exc}") from None

@@ -1,0 +1,387 @@
+"""``pomona bench harvest``: the whole system, measured the way the thesis measured its robot (table 6.6).
+
+For each scene (a generated seed, or any scene file in the documented format) the full stack
+runs as separate processes (twin, camera, perception, planner, arm, orchestrator) and
+harvests until no apple is left. The twin is the judge: the reachable apples of each scene,
+the true centre of each tried apple, contacts, and whether an apple landed in the box.
+
+Writes ``DIR/results.json`` (one block per perception mode, see :func:`metrics`),
+``DIR/table.md`` (the shape of the thesis's table 6.6, the thesis's values beside ours),
+``DIR/cycle_time_hist.png``, ``DIR/stage_breakdown.png`` and the raw attempt records
+``DIR/<mode>/<scene>.jsonl``.
+
+Definitions (thesis section 6.2.2, table 6.6):
+
+- motion time: planning, execution to the apple, grasp, planning and execution to the box, per
+  placed apple: planning is compute wall time, motions are robot time (simulated in the twin);
+- full cycle: everything the robot did during the run (all motions, all planning, all scene
+  updates, home moves and failed tries included) divided by the apples placed;
+- apples per minute: lower = 60 / (motion + scene update) (one scene update per apple); upper
+  = 60 / (motion + scene update / apples detected per scene update) (all apples of one update
+  are picked; the thesis's 5.3252 implies 5.3 apples per inference);
+- success: placed / attempts (the thesis's 79.2 %) and placed / reachable apples;
+- hard collision rate: attempts with at least one hard contact / attempts;
+- repeatability: the std of the estimated centre of the same true apple over its attempts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+THESIS: dict[str, Any] = {  # table 6.6 and section 6.2.2 of the thesis
+    "motion_time_s": {"mean": 9.9832, "q1": 7.8607, "q3": 11.4904, "std": 2.8259},
+    "scene_update_s": {"mean": 6.8382, "std": 1.1210},
+    "apples_per_min": {"lower": 3.5669, "upper": 5.3252},
+    "hard_collision_rate": 0.0891,
+    "success_rate_attempts": 0.7921,
+    "repeatability_std_cm": {"x": 1.4694, "y": 1.7841, "z": 1.5809, "all": 2.8003},
+}
+TARGETS = {"success_rate_reachable": 0.95, "hard_collision_rate": 0.01, "motion_time_s": 6.0, "scene_update_ms": 150.0}
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"1-30"``, ``"4,8,15"`` or a mix (``"1-3,7"``) to a list of seeds, in order, no duplicates."""
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if "-" in part[1:]:
+            a, b = part.split("-", 1) if not part.startswith("-") else (part, "")
+            try:
+                lo, hi = int(a), int(b)
+            except ValueError:
+                raise ValueError(f"seed range {part!r} must look like 1-30") from None
+            if hi < lo:
+                raise ValueError(f"seed range {part!r} is empty")
+            seeds = list(range(lo, hi + 1))
+        else:
+            try:
+                seeds = [int(part)]
+            except ValueError:
+                raise ValueError(f"seed {part!r} is not an integer (expected e.g. 1-30 or 4,8,15)") from None
+        for s in seeds:
+            if s not in out:
+                out.append(s)
+    if not out:
+        raise ValueError(f"no seeds in {text!r}")
+    return out
+
+
+@dataclass(frozen=True)
+class SceneRun:
+    scene: str
+    n_apples: int
+    reachable: int
+    summary: dict[str, Any]  # the orchestrator's --summary
+    attempts: list[dict[str, Any]]
+    wall_s: float
+    error: str = ""
+
+
+def _q(values: list[float], q: float) -> float | None:
+    return float(np.quantile(np.asarray(values), q)) if values else None
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(statistics.fmean(values)) if values else None
+
+
+def metrics(runs: list[SceneRun]) -> dict[str, Any]:
+    """The figures of one perception mode over scenes (pure; see the module doc for definitions)."""
+    att = [a for r in runs for a in r.attempts]
+    placed = [a for a in att if a.get("placed")]
+    motion = [float(a["motion_time_s"]) for a in placed]
+    updates = [u for r in runs for u in r.summary.get("stats", {}).get("scene_updates", [])]
+    upd_ms = [float(u["update_ms"]) for u in updates]
+    with_apples = [int(u["n_apples"]) for u in updates if int(u["n_apples"]) > 0]
+    robot_s = sum(float(r.summary.get("stats", {}).get("robot_s", 0.0)) for r in runs)
+    planning_s = sum(float(r.summary.get("stats", {}).get("planning_s", 0.0)) for r in runs)
+    update_s_total = sum(upd_ms) / 1e3
+    reachable = sum(r.reachable for r in runs)
+    errors = [1e3 * float(a["position_error_m"]) for a in att if a.get("position_error_m") is not None]
+    m_motion = _mean(motion)
+    m_update_s = (_mean(upd_ms) or 0.0) / 1e3
+    per_update = _mean([float(n) for n in with_apples]) or 1.0
+    apm: dict[str, float | None] = {"lower": None, "upper": None, "apples_per_scene_update": per_update}
+    if m_motion:
+        apm["lower"] = 60.0 / (m_motion + m_update_s)
+        apm["upper"] = 60.0 / (m_motion + m_update_s / per_update)
+    # repeatability: std of the estimates of one true apple (attempts of the same apple)
+    by_apple: dict[tuple[str, int], list[list[float]]] = {}
+    for r in runs:
+        for a in r.attempts:
+            if a.get("true_apple_id") is not None and a.get("estimated_centre_world_m") is not None:
+                by_apple.setdefault((r.scene, int(a["true_apple_id"])), []).append(a["estimated_centre_world_m"])
+    stds = [np.std(np.asarray(v), axis=0) for v in by_apple.values() if len(v) >= 2]
+    rep = None
+    if stds:
+        s = np.mean(np.asarray(stds), axis=0) * 100.0
+        rep = {"x": float(s[0]), "y": float(s[1]), "z": float(s[2]), "n_apples": len(stds)}
+    stage: dict[str, float] = {}
+    for a in placed:
+        for k, v in (a.get("stage_times_s") or {}).items():
+            stage[k] = stage.get(k, 0.0) + float(v) / len(placed)
+    outcomes: dict[str, int] = {}
+    for a in att:
+        outcomes[a["outcome"]] = outcomes.get(a["outcome"], 0) + 1
+    n_placed = len(placed)
+    return {
+        "scenes": len(runs),
+        "scene_errors": [f"{r.scene}: {r.error}" for r in runs if r.error],
+        "apples": sum(r.n_apples for r in runs),
+        "attempts": len(att),
+        "placed": n_placed,
+        "reachable": reachable,
+        "outcomes": outcomes,
+        "success_rate_attempts": n_placed / len(att) if att else None,
+        "success_rate_reachable": n_placed / reachable if reachable else None,
+        "hard_collision_rate": sum(1 for a in att if int(a.get("hard_contacts", 0)) > 0) / len(att) if att else None,
+        "soft_contacts": sum(int(a.get("soft_contacts", 0)) for a in att),
+        "soft_contacts_per_attempt": _mean([float(a.get("soft_contacts", 0)) for a in att]),
+        "motion_time_s": {"mean": m_motion, "q1": _q(motion, 0.25), "q3": _q(motion, 0.75),
+                          "std": float(np.std(motion, ddof=1)) if len(motion) > 1 else None, "n": len(motion)},
+        "cycle_time_s": {"mean": (robot_s + planning_s + update_s_total) / n_placed if n_placed else None,
+                         "definition": "(all robot time + all planning + all scene updates) / placed"},
+        "scene_update_ms": {"median": _q(upd_ms, 0.5), "mean": _mean(upd_ms), "n": len(upd_ms)},
+        "apples_per_min": apm,
+        "position_error_mm": {"median": _q(errors, 0.5), "p90": _q(errors, 0.9), "n": len(errors)},
+        "repeatability_std_cm": rep,
+        "stage_mean_s": stage,
+        "time_split_s": {"robot_time_total": robot_s, "planning_compute_total": planning_s,
+                         "scene_update_compute_total": update_s_total,
+                         "bench_wall_total": sum(r.wall_s for r in runs)},
+    }
+
+
+def _fmt(v: Any, fmt: str = "{:.2f}", scale: float = 1.0) -> str:
+    if v is None:
+        return "—"
+    return fmt.format(v * scale)
+
+
+def markdown_table(results: dict[str, dict[str, Any]]) -> str:
+    """Table 6.6's rows, the thesis's value beside ours (one column per perception mode)."""
+    modes = list(results)
+    head = "| metric | thesis (table 6.6) | target | " + " | ".join(f"ours, perception={m}" for m in modes) + " |"
+    sep = "|---|---|---|" + "---|" * len(modes)
+    rows: list[tuple[str, str, str, list[str]]] = []
+
+    def row(name: str, thesis: str, target: str, key) -> None:
+        rows.append((name, thesis, target, [key(results[m]) for m in modes]))
+
+    T: dict[str, Any] = THESIS
+    row("motion time, mean [s]", f"{T['motion_time_s']['mean']:.4f}", "≤ 6", lambda r: _fmt(r["motion_time_s"]["mean"]))
+    row("motion time, 1st quartile [s]", f"{T['motion_time_s']['q1']:.4f}", "", lambda r: _fmt(r["motion_time_s"]["q1"]))
+    row("motion time, 3rd quartile [s]", f"{T['motion_time_s']['q3']:.4f}", "", lambda r: _fmt(r["motion_time_s"]["q3"]))
+    row("motion time, std [s]", f"{T['motion_time_s']['std']:.4f}", "", lambda r: _fmt(r["motion_time_s"]["std"]))
+    row("full cycle incl. perception, per apple [s]", "—", "", lambda r: _fmt(r["cycle_time_s"]["mean"]))
+    row("scene update / inference, median [ms]", f"{1e3 * T['scene_update_s']['mean']:.0f} (mean)", "≤ 150",
+        lambda r: _fmt(r["scene_update_ms"]["median"], "{:.0f}"))
+    row("apple grasping rate, lower [apples/min]", f"{T['apples_per_min']['lower']:.4f}", "",
+        lambda r: _fmt(r["apples_per_min"]["lower"]))
+    row("apple grasping rate, upper [apples/min]", f"{T['apples_per_min']['upper']:.4f}", "",
+        lambda r: _fmt(r["apples_per_min"]["upper"]))
+    row("hard collision rate [% of attempts]", f"{100 * T['hard_collision_rate']:.2f}", "≤ 1",
+        lambda r: _fmt(r["hard_collision_rate"], "{:.1f}", 100))
+    row("success rate [% of attempts]", f"{100 * T['success_rate_attempts']:.2f}", "",
+        lambda r: _fmt(r["success_rate_attempts"], "{:.1f}", 100))
+    row("success rate [% of reachable apples]", "—", "≥ 95", lambda r: _fmt(r["success_rate_reachable"], "{:.1f}", 100))
+    row("apple position error vs truth, median / p90 [mm]", "— (no ground truth)", "",
+        lambda r: f"{_fmt(r['position_error_mm']['median'], '{:.1f}')} / {_fmt(r['position_error_mm']['p90'], '{:.1f}')}")
+    rep = T["repeatability_std_cm"]
+    row("repeatability, mean std x / y / z [cm]", f"{rep['x']:.2f} / {rep['y']:.2f} / {rep['z']:.2f}", "",
+        lambda r: "—" if not r["repeatability_std_cm"] else
+        "{x:.2f} / {y:.2f} / {z:.2f}".format(**r["repeatability_std_cm"]))
+    row("soft contacts per attempt", "— (leaves not modelled)", "", lambda r: _fmt(r["soft_contacts_per_attempt"]))
+    row("attempts / placed / reachable", "101 attempts", "",
+        lambda r: f"{r['attempts']} / {r['placed']} / {r['reachable']}")
+    lines = [head, sep] + [f"| {n} | {t} | {g} | " + " | ".join(v) + " |" for n, t, g, v in rows]
+    return "\n".join(lines) + "\n"
+
+
+def plots(results: dict[str, dict[str, Any]], per_mode_attempts: dict[str, list[dict]], out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for mode, atts in per_mode_attempts.items():
+        mt = [a["motion_time_s"] for a in atts if a.get("placed")]
+        if mt:
+            ax.hist(mt, bins=20, alpha=0.6, label=f"ours, perception={mode} (n={len(mt)})")
+    ax.axvline(THESIS["motion_time_s"]["mean"], color="k", ls="--", label="thesis mean 9.98 s")
+    ax.set_xlabel("motion time per placed apple [s] (planning + robot time)")
+    ax.set_ylabel("apples")
+    ax.legend()
+    ax.set_title("Cycle (motion) time per apple")
+    fig.tight_layout()
+    fig.savefig(out / "cycle_time_hist.png", dpi=120)
+    plt.close(fig)
+    files.append("cycle_time_hist.png")
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    stages = [("scene update (amortised)", None), ("planning", "plan"), ("to apple", "PLAN_AND_EXECUTE.robot_s"),
+              ("grasp + retreat", "GRASP.robot_s"), ("to box + release", "PLACE.robot_s")]
+    modes = list(results)
+    bottoms = np.zeros(len(modes) + 1)
+    labels = ["thesis"] + [f"ours ({m})" for m in modes]
+    for name, key in stages:
+        vals = [0.0]
+        for m in modes:
+            r = results[m]
+            if key is None:
+                upd = (r["scene_update_ms"]["mean"] or 0.0) / 1e3
+                vals.append(upd / (r["apples_per_min"]["apples_per_scene_update"] or 1.0))
+            elif key == "plan":
+                atts = [a for a in per_mode_attempts[m] if a.get("placed")]
+                vals.append(_mean([a["plan_time_s"] for a in atts]) or 0.0)
+            else:
+                vals.append(r["stage_mean_s"].get(key, 0.0))
+        ax.bar(labels, vals, bottom=bottoms, label=name)
+        bottoms += np.asarray(vals)
+    ax.bar(["thesis"], [THESIS["motion_time_s"]["mean"]], color="grey", label="thesis motion time (no breakdown)")
+    ax.bar(["thesis"], [THESIS["scene_update_s"]["mean"] / 5.3], bottom=[THESIS["motion_time_s"]["mean"]],
+           color="lightgrey", label="thesis inference / 5.3 apples")
+    ax.set_ylabel("seconds per placed apple")
+    ax.set_title("Per-stage time per apple")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "stage_breakdown.png", dpi=120)
+    plt.close(fig)
+    files.append("stage_breakdown.png")
+    return files
+
+
+def run_scene(scene: str, *, seed: int | None, scene_file: str | None, mode: str, out: Path, policy: str, order: str,
+              time_factor: float, timeout_s: float, robot_id: str, extra_orch: tuple[str, ...] = (),
+              echo: bool = False) -> SceneRun:
+    """One scene: start the stack, read the twin's truth, harvest, stop, collect."""
+    from pomona.common.messages import SimGroundTruth, SimRequest
+    from pomona.common.transport import TransportError, query
+
+    from pomona.launch import Stack, StackConfig
+
+    out.mkdir(parents=True, exist_ok=True)
+    records = out / f"{scene}.jsonl"
+    summary_file = out / f"{scene}.summary.json"
+    for f in (records, summary_file):
+        if f.exists():
+            f.unlink()
+    orch = ("--records", str(records), "--summary", str(summary_file), "--perceive", policy, "--order", order,
+            "--no-autostart", "--quiet", *extra_orch)
+    cfg = StackConfig(robot_id=robot_id, seed=seed, scene_file=scene_file, perception=mode, time_factor=time_factor,
+                      orchestrator_args=orch, log_dir=str(out / f"{scene}.logs"),
+                      echo=("orchestrator",) if echo else ())
+    stack = Stack(cfg)
+    t0 = time.monotonic()
+    stack.start()
+    error, n_apples, reachable = "", 0, 0
+    try:
+        missing = stack.wait_healthy(timeout_s=180.0)
+        if missing:
+            raise RuntimeError(f"services not up: {missing} (see {out / (scene + '.logs')})")
+        from pomona.common.messages import OrchestratorCommand, OrchestratorReply
+
+        gt = query(stack._session, stack.ks.sim_ground_truth, SimRequest(action="ground_truth"), SimGroundTruth, 10.0)
+        n_apples = len(gt.apples)
+        reachable = sum(1 for a in gt.apples if a.reachable)
+        if stack.wait_healthy(["orchestrator"], 60.0):
+            raise RuntimeError("the orchestrator did not come up")
+        query(stack._session, stack.ks.orchestrator_command, OrchestratorCommand("start"), OrchestratorReply, 10.0)
+        code = stack.wait_for_exit("orchestrator", timeout_s)
+        if code is None:
+            error = f"timeout after {timeout_s:.0f} s"
+    except (RuntimeError, TransportError) as exc:
+        error = str(exc)
+    finally:
+        stack.stop()
+    from pomona.services.orchestrator.records import read_attempts
+
+    attempts = read_attempts(records) if records.exists() else []
+    summary = json.loads(summary_file.read_text()) if summary_file.exists() else {}
+    if not error and summary.get("final_state") not in ("DONE", None):
+        error = f"orchestrator ended in {summary.get('final_state')}: {summary.get('detail')}"
+    return SceneRun(scene, n_apples, reachable, summary, attempts, time.monotonic() - t0, error)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pomona bench harvest", description=__doc__.splitlines()[0])
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--seeds", help="generated scenes: 1-30 or 4,8,15")
+    src.add_argument("--scenes", nargs="+", help="scene files in the documented format")
+    p.add_argument("--perception", default="model,oracle", help="model, oracle, or both comma-separated")
+    p.add_argument("--policy", choices=("batch", "every_pick"), default="batch")
+    p.add_argument("--order", choices=("nearest", "listed", "reachability"), default="nearest")
+    p.add_argument("--time-factor", type=float, default=0.0, help="sim arm: 0 = as fast as possible")
+    p.add_argument("--timeout-per-scene-s", type=float, default=900.0)
+    p.add_argument("--out", required=True)
+    p.add_argument("--echo", action="store_true", help="show the orchestrator's live lines")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from tqdm import tqdm
+
+    args = build_parser().parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    modes = [m.strip() for m in args.perception.split(",") if m.strip()]
+    for m in modes:
+        if m not in ("model", "oracle"):
+            raise SystemExit(f"--perception takes model and/or oracle, got {m!r}")
+    scenes: list[tuple[str, int | None, str | None]]
+    if args.seeds:
+        scenes = [(f"seed{s}", s, None) for s in parse_seeds(args.seeds)]
+    else:
+        for f in args.scenes:
+            if not os.path.isfile(f):
+                raise SystemExit(f"scene file {f!r} does not exist")
+        scenes = [(Path(f).stem, None, os.path.abspath(f)) for f in args.scenes]
+    results: dict[str, dict[str, Any]] = {}
+    per_mode: dict[str, list[dict]] = {}
+    t_start = time.monotonic()
+    for mode in modes:
+        runs = []
+        bar = tqdm(scenes, desc=f"harvest perception={mode}", unit="scene")
+        for k, (name, seed, file) in enumerate(bar):
+            run = run_scene(name, seed=seed, scene_file=file, mode=mode, out=out / mode, policy=args.policy,
+                            order=args.order, time_factor=args.time_factor, timeout_s=args.timeout_per_scene_s,
+                            robot_id=f"bench{os.getpid()}{mode[0]}{k}", echo=args.echo)
+            runs.append(run)
+            placed = sum(1 for r in runs for a in r.attempts if a.get("placed"))
+            bar.set_postfix(placed=placed, attempts=sum(len(r.attempts) for r in runs), errors=sum(bool(r.error) for r in runs))
+        results[mode] = metrics(runs)
+        results[mode]["per_attempt"] = [dict(a, scene=r.scene) for r in runs for a in r.attempts]
+        results[mode]["per_scene"] = [{"scene": r.scene, "apples": r.n_apples, "reachable": r.reachable,
+                                       "attempts": len(r.attempts), "placed": sum(1 for a in r.attempts if a.get("placed")),
+                                       "wall_s": r.wall_s, "error": r.error} for r in runs]
+        per_mode[mode] = results[mode]["per_attempt"]
+    doc: dict[str, Any] = {"config": {"scenes": [s[0] for s in scenes], "policy": args.policy, "order": args.order,
+                                      "time_factor": args.time_factor, "bench_wall_s": time.monotonic() - t_start},
+                           "thesis": THESIS, "targets": TARGETS}
+    # top-level keys of the first mode (the issue's flat schema), every mode under "by_perception"
+    first = results[modes[0]]
+    doc.update({k: first[k] for k in ("attempts", "placed", "reachable", "success_rate_attempts",
+                                      "success_rate_reachable", "hard_collision_rate", "soft_contacts",
+                                      "motion_time_s", "cycle_time_s", "scene_update_ms", "apples_per_min",
+                                      "position_error_mm", "per_attempt")})
+    doc["perception"] = modes[0]
+    doc["by_perception"] = results
+    (out / "results.json").write_text(json.dumps(doc, indent=1, default=float))
+    (out / "table.md").write_text(markdown_table(results))
+    plots(results, per_mode, out)
+    print(markdown_table(results))
+    print(f"wrote {out / 'results.json'}, {out / 'table.md'}, cycle_time_hist.png, stage_breakdown.png")
+    return 0

@@ -1,0 +1,1 @@
+"""Test helpers of the deployment tests: a scripted message run, Linux network namespaces."""

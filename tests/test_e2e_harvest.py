@@ -1,0 +1,111 @@
+"""The whole stack as separate processes on one seeded scene: apples end in the box.
+
+Twin, camera (sim driver), perception (oracle: the twin's labels, so the test checks the
+loop, not the model), planner, arm (sim driver) and orchestrator, each its own process,
+talking only over zenoh on loopback.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from pomona.common.keys import KeySpace
+from pomona.common.messages import (
+    FsmState,
+    OrchestratorCommand,
+    OrchestratorReply,
+    SimGroundTruth,
+    SimRequest,
+)
+from pomona.common.transport import LivenessWatcher, fetch_latest, open_session, query
+from pomona.services.orchestrator.records import read_attempts
+
+from pomona.launch import SERVICE_ORDER, Stack, StackConfig
+
+pytestmark = pytest.mark.slow
+
+SEED = int(os.environ.get("POMONA_E2E_SEED", "3"))
+
+
+def test_whole_stack_harvests_a_seeded_scene_into_the_box(tmp_path):
+    records, summary = tmp_path / "attempts.jsonl", tmp_path / "summary.json"
+    cfg = StackConfig(robot_id=f"t{os.getpid()}e2e", seed=SEED, perception="oracle", time_factor=0.0,
+                      orchestrator_args=("--records", str(records), "--summary", str(summary), "--no-autostart",
+                                         "--quiet", "--max-scene-updates", "4"),
+                      log_dir=str(tmp_path / "logs"), echo=())
+    stack = Stack(cfg)
+    stack.start()
+    try:
+        missing = stack.wait_healthy(timeout_s=180.0)
+        assert not missing, f"not up: {missing}; logs in {tmp_path / 'logs'}"
+        assert not stack.wait_healthy(["orchestrator"], 60.0)
+        s = stack._session
+        before = query(s, stack.ks.sim_ground_truth, SimRequest(action="ground_truth"), SimGroundTruth, 10.0)
+        reachable = [a for a in before.apples if a.reachable]
+        assert reachable, "the seeded scene must have reachable apples"
+        assert not any(a.in_box for a in before.apples)
+        query(s, stack.ks.orchestrator_command, OrchestratorCommand("start"), OrchestratorReply, 10.0)
+        code = stack.wait_for_exit("orchestrator", 600.0)
+        assert code == 0, f"orchestrator exit {code}; see {tmp_path / 'logs' / 'orchestrator.log'}"
+        after = query(s, stack.ks.sim_ground_truth, SimRequest(action="ground_truth"), SimGroundTruth, 10.0)
+        # a late joiner reads the orchestrator's last state from the latched publisher ... gone with the process,
+        # so read the records instead
+        atts = read_attempts(records)
+        placed = [a for a in atts if a["placed"]]
+        in_box = [a for a in after.apples if a.in_box]
+        assert placed, f"nothing placed: {[(a['outcome'], a['message']) for a in atts]}"
+        assert len(in_box) == len(placed)  # the twin's box holds exactly the apples the records say
+        assert {a["true_apple_id"] for a in placed} == {a.apple_id for a in in_box}
+        assert all(a["truth_source"] == "sim_ground_truth" for a in atts)
+        assert all(a["hard_contacts"] == 0 for a in placed)
+        assert all(a["motion_time_s"] > 0 and a["robot_time_s"] > 0 for a in placed)
+    finally:
+        codes = stack.stop()
+    assert all(c == 0 for n, c in codes.items()), f"unclean exits: {codes}"
+
+
+def test_pomona_up_starts_every_service_shows_health_and_stops_all_on_sigint(tmp_path):
+    rid = f"t{os.getpid()}up"
+    env = dict(os.environ, POMONA_ROBOT_ID=rid, MUJOCO_GL=os.environ.get("MUJOCO_GL", "osmesa"))
+    proc = subprocess.Popen([sys.executable, "-m", "pomona.cli", "up", "--robot-id", rid, "--no-orchestrator",
+                             "--perception", "oracle", "--seed", str(SEED), "--quiet"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    s = open_session()
+    watcher = LivenessWatcher(s, KeySpace(rid))
+    try:
+        wanted = [n for n in SERVICE_ORDER if n != "orchestrator"]
+        watcher.wait_for(wanted, 180.0)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+        assert proc.returncode == 0
+        assert "[up] arm UP" in out and "stopped:" in out
+        deadline = time.monotonic() + 10
+        while watcher.alive() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not watcher.alive(), f"still up after Ctrl-C: {watcher.alive()}"
+        stopped = out.rsplit("stopped:", 1)[1]
+        assert "killed" not in out, out[-2000:]
+        assert all(f"'{n}': 0" in stopped for n in wanted), stopped
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        watcher.undeclare()
+        s.close()
+    _ = FsmState, fetch_latest  # (used by the orchestrator test below)
+
+
+def test_orchestrator_reports_missing_services_and_gives_up(tmp_path):
+    rid = f"t{os.getpid()}miss"
+    summary = tmp_path / "s.json"
+    proc = subprocess.run([sys.executable, "-m", "pomona.cli", "orchestrator", "--robot-id", rid, "--wait-services-s",
+                           "2", "--summary", str(summary)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1
+    assert "waiting for services: arm, camera, perception, planner" in proc.stdout
+    assert "services missing after 2 s: arm, camera, perception, planner" in proc.stdout

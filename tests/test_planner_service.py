@@ -1,0 +1,89 @@
+"""The planner as its own process, queried over zenoh on loopback."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from pomona.bench import planner as bench
+from pomona.common.keys import KeySpace
+from pomona.common.messages import (
+    AppleList,
+    LabeledPointCloud,
+    PixelClass,
+    PlanError,
+    PlanningSceneSummary,
+    PlanReply,
+    PlanRequest,
+    StopRequest,
+)
+from pomona.common.transport import Latest, RemoteError, TransportConfig, TypedPublisher, open_session, query
+from pomona.sim.generate import START_JOINTS_RAD, generate_scene
+
+
+@pytest.mark.slow
+def test_service_plans_and_rejects_bad_requests():
+    rid = f"t{os.getpid()}p"
+    ks = KeySpace(rid)
+    proc = subprocess.Popen([sys.executable, "-m", "pomona.services.planner.service", "--robot-id", rid],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    session = open_session(TransportConfig.from_env())
+    try:
+        summary = Latest(session, ks.planner_scene, PlanningSceneSummary)
+        q0 = np.array(START_JOINTS_RAD)
+        deadline = time.monotonic() + 30
+        while True:  # wait for the service to answer
+            try:
+                rep = query(session, ks.planner_plan, PlanRequest("j", q0, "joints", joints_rad=q0 + 0.1),
+                            PlanReply, 5.0)
+                break
+            except Exception:
+                if time.monotonic() > deadline or proc.poll() is not None:
+                    raise
+                time.sleep(0.5)
+        assert rep.success and rep.segments and rep.segments[0].label == "to_goal"
+        # bad requests: an apple that is not in the scene, a wrong schema, an unknown planner
+        rep = query(session, ks.planner_plan, PlanRequest("a", q0, "apple", apple_id=5), PlanReply, 5.0)
+        assert not rep.success and rep.error is PlanError.INVALID_REQUEST and "not in the planning scene" in rep.message
+        with pytest.raises(RemoteError) as ei:
+            query(session, ks.planner_plan, StopRequest("x"), PlanReply, 5.0)
+        assert ei.value.reply.code == "bad_request"
+        rep = query(session, ks.planner_plan, PlanRequest("p", q0, "joints", joints_rad=q0, planner="Foo"),
+                    PlanReply, 5.0)
+        assert rep.error is PlanError.INVALID_REQUEST and "unknown planner" in rep.message
+        rep = query(session, ks.planner_plan,
+                    PlanRequest("s", np.array([0.0, 2.6, -2.6, 0, 0, 0]), "joints", joints_rad=q0), PlanReply, 5.0)
+        assert rep.error is PlanError.START_IN_COLLISION
+        # a scene update: oracle clouds of a twin scene; then plan to an apple
+        sc = generate_scene(1003)
+        clouds, apples = bench.oracle_perception(sc)
+        pubs = {}
+        for c in clouds:
+            key = ks.perception_cloud(PixelClass(int(c.class_id[0])))
+            pubs[key] = TypedPublisher(session, key, LabeledPointCloud)
+            pubs[key].put(c)
+        TypedPublisher(session, ks.perception_apples, AppleList).put(apples)
+        end = time.monotonic() + 30
+        s = summary.wait(20.0)
+        while s.n_apples != len(sc.apples) and time.monotonic() < end:  # clouds and apples arrive apart
+            s = summary.wait(20.0, newer_than=summary.count)
+        assert s.n_apples == len(sc.apples) and s.n_hard_voxels > 1000
+        results = []
+        for a in sc.apples:
+            rep = query(session, ks.planner_plan, PlanRequest(f"x{a.apple_id}", q0, "apple", apple_id=a.apple_id),
+                        PlanReply, 10.0)
+            results.append(rep)
+            if rep.success:
+                assert [g.label for g in rep.segments] == ["to_pregrasp", "approach", "retreat"]
+                break
+            assert rep.error in (PlanError.NO_IK, PlanError.GOAL_IN_COLLISION, PlanError.NO_PATH, PlanError.TIMEOUT)
+        # NOTE: on this scene no apple is plannable yet (see the report); only the error flow is checked
+    finally:
+        session.close()
+        proc.terminate()
+        out, _ = proc.communicate(timeout=15)
+        assert proc.returncode == 0, out.decode()[-2000:]

@@ -1,0 +1,191 @@
+"""Judging motion in the twin: hard and soft contacts, refused trajectories, the grasp rules, reachability."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pomona.sim  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+import numpy as np
+import pytest
+from pomona.common import frames
+from pomona.common import robot_description as rd
+from pomona.common.ik import IkProblem, IkSolver
+from pomona.common.messages import ARM_JOINT_NAMES, JointTrajectory
+from pomona.sim import judge
+from pomona.sim.generate import generate_scene
+from pomona.sim.reachability import ReachabilityChecker
+from pomona.sim.scene import Apple, BranchSegment, Leaf, Scene, Wire, load_scene
+from pomona.sim.world import World
+
+SIMPLE = Path(__file__).parent / "data" / "sim_simple_row.json"
+
+
+def traj(qs: list[np.ndarray], duration_s: float = 1.0) -> JointTrajectory:
+    q = np.asarray(qs, float)
+    n = len(q)
+    return JointTrajectory("test", list(ARM_JOINT_NAMES), np.linspace(0.0, duration_s, n), q, np.zeros_like(q),
+                           np.zeros_like(q))
+
+
+@pytest.fixture(scope="module")
+def simple() -> Scene:
+    return load_scene(SIMPLE)
+
+
+def empty(scene: Scene, **objects) -> Scene:
+    base = {"poles": [], "wires": [], "branches": [], "leaves": [], "apples": []}
+    return dataclasses.replace(scene, **{**base, **objects})
+
+
+@pytest.fixture(scope="module")
+def sweep(simple):
+    """A joint_1 swing from the start pose, and tool positions along it."""
+    w = World(empty(simple))
+    q0 = w.q_rad
+    q1 = q0 + np.array([1.0, 0, 0, 0, 0, 0])
+    tool = []
+    for a in np.linspace(0, 1, 11):
+        w.set_arm(q0 + a * (q1 - q0))
+        tool.append(w.world_from_tool()[:3, 3].copy())
+    return q0, q1, np.array(tool)
+
+
+def test_motion_through_branch_is_hard(simple, sweep):
+    q0, q1, tool = sweep
+    mid = tool[5]
+    branch = BranchSegment("b", "t", tuple(mid - [0, 0, 0.3]), tuple(mid + [0, 0, 0.3]), 0.01)
+    w = World(empty(simple, branches=[branch]))
+    j = judge.execute(w, traj([q0, q1]))
+    assert j.success
+    hard = j.hard_contacts
+    assert hard and {c.object_class for c in hard} == {"branch"} and hard[0].object_name == "b"
+    assert all(c.link in ("gripper_base_link", "left_finger", "right_finger", "camera_link", "upper_wrist_link",
+                          "lower_wrist_link") for c in hard)
+    assert 0.0 < hard[0].time_s < 0.5  # the fingers lead the tool by up to 9 cm
+    assert np.allclose(w.q_rad, q1)
+
+
+def test_motion_through_leaves_is_soft(simple, sweep):
+    q0, q1, tool = sweep
+    leaves = [Leaf(f"l{i}", tuple(p), (0.04, 0.02, 0.0012)) for i, p in enumerate(tool[3:8])]
+    w = World(empty(simple, leaves=leaves))
+    j = judge.execute(w, traj([q0, q1]))
+    assert j.contacts and not j.hard_contacts
+    assert {c.object_class for c in j.contacts} == {"leaf"}
+    assert len({c.object_name for c in j.contacts}) >= 4
+
+
+def test_free_motion_has_no_contacts(simple, sweep):
+    q0, q1, _ = sweep
+    w = World(empty(simple))
+    assert judge.execute(w, traj([q0, q1])).contacts == []
+
+
+def test_thin_wire_is_caught(simple, sweep):
+    """A 2 mm wire across the path of a fast swing (1 rad in 0.2 s) is still a hard contact."""
+    q0, q1, tool = sweep
+    wire = Wire("w", tuple(tool[5] - [0, 0, 1.0]), tuple(tool[5] + [0, 0, 1.0]), 0.001)
+    w = World(empty(simple, wires=[wire]))
+    j = judge.execute(w, traj([q0, q1], 0.2))
+    assert [c.object_class for c in j.hard_contacts][:1] == ["wire"]
+
+
+def test_refused_trajectories(simple):
+    w = World(empty(simple))
+    q0 = w.q_rad
+    far = judge.execute(w, traj([q0 + 0.1, q0 + 0.2]))
+    assert not far.success and "starts" in far.message
+    over = q0.copy()
+    over[2] = rd.upper_limits_rad()[2] + 0.1
+    lim = judge.execute(w, traj([q0, over]))
+    assert not lim.success and "joint_3" in lim.message
+    bad = JointTrajectory("x", ["a", "b", "c", "d", "e", "f"], np.array([0.0, 1.0]), np.stack([q0, q0]),
+                          np.zeros((2, 6)), np.zeros((2, 6)))
+    assert "joint_names" in judge.execute(w, bad).message
+    assert np.allclose(w.q_rad, q0)
+
+
+# --------------------------------------------------------------------------- grasping
+
+def apple_world(simple, offset_gripper_m=(0.0, 0.0, 0.0), radius_m=0.04) -> World:
+    w = World(empty(simple))
+    T = w.world_from_tool()
+    Tg = w.world_from_gripper()
+    c = T[:3, 3] + Tg[:3, :3] @ np.asarray(offset_gripper_m)
+    apple = Apple(0, tuple(c), radius_m, "red", stem_top_m=tuple(c + [0, 0, radius_m + 0.03]))
+    return World(empty(simple, apples=[apple]))
+
+
+def test_grasp_carry_drop(simple):
+    w = apple_world(simple)
+    g = w.close_gripper()
+    assert g.grasped_apple_id == 0 and g.width_m == pytest.approx(0.08)
+    q0 = w.q_rad
+    q1 = q0 + np.array([0.4, -0.2, 0.1, 0, 0, 0])
+    j = judge.execute(w, traj([q0, q1]))
+    assert j.success and not j.contacts  # the held apple is not a contact
+    assert np.allclose(w.apple_centre(0), w.world_from_tool()[:3, 3], atol=1e-9)
+    gt = {a.apple_id: a for a in w.ground_truth().apples}
+    assert gt[0].picked and not gt[0].in_box
+    o = w.open_gripper()
+    assert "dropped" in o.message and o.grasped_apple_id is None
+    assert w.apple_centre(0)[2] == pytest.approx(0.04)
+    assert not w.ground_truth().apples[0].in_box
+
+
+def test_grasp_and_place_in_box(simple):
+    w = apple_world(simple)
+    assert w.close_gripper().grasped_apple_id == 0
+    box = np.asarray(w.scene.station.box.centre_m)
+    T_target = frames.make_transform(frames.frame_from_z_axis([0, 0, -1.0]), box + [0, 0, 0.25])
+    prob = IkProblem.from_world(T_target, w.world_from_base(), mode="approach", max_seeds=40)
+    sol = IkSolver().solve(prob, [w.q_rad])
+    assert sol.success
+    path = [w.q_rad + a * (sol.q - w.q_rad) for a in np.linspace(0, 1, 20)]
+    judge.execute(w, traj(path, 3.0))
+    assert w.over_box(w.apple_centre(0), 0.04)
+    assert "placed" in w.open_gripper().message
+    a = w.ground_truth().apples[0]
+    assert a.picked and a.in_box
+
+
+@pytest.mark.parametrize(("offset", "radius", "width", "why"), [
+    ((0.03, 0.0, 0.0), 0.04, None, "off the finger pads in x"),
+    ((0.0, 0.03, 0.0), 0.04, None, "off centre between the fingers"),
+    ((0.0, 0.0, 0.04), 0.04, None, "beyond the fingertips"),
+    ((0.0, 0.0, -0.03), 0.04, None, "too deep: inside the gripper body"),
+    ((0.0, 0.0, 0.0), 0.04, 0.085, "commanded width wider than the apple"),
+    ((0.0, 0.0, 0.0), 0.058, None, "wider than the open gripper"),
+])
+def test_grasp_refused(simple, offset, radius, width, why):
+    w = apple_world(simple, offset, radius)
+    g = w.close_gripper(width)
+    assert g.success and g.grasped_apple_id is None, why
+    assert not w.ground_truth().apples[0].picked
+
+
+def test_close_width_validated(simple):
+    w = apple_world(simple)
+    assert not w.close_gripper(0.5).success
+    assert w.close_gripper(0.0).grasped_apple_id == 0
+
+
+# --------------------------------------------------------------------------- reachability
+
+def test_reachability_hand_written(simple):
+    w = World(simple)
+    r = ReachabilityChecker(w).check_all()
+    assert r[0].reachable and not r[1].reachable
+    # the arm at the grasp holds tool_frame at the apple
+    w.set_arm(r[0].q_grasp_rad)
+    assert np.linalg.norm(w.world_from_tool()[:3, 3] - np.array(simple.apples[0].centre_m)) < 1e-3
+
+
+@pytest.mark.slow
+def test_generated_scenes_have_reachable_and_unreachable():
+    counts = []
+    for seed in (1, 2):
+        r = ReachabilityChecker(World(generate_scene(seed))).check_all()
+        counts.append(sum(x.reachable for x in r.values()))
+        assert 0 < counts[-1] < len(r)

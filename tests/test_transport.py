@@ -1,0 +1,427 @@
+"""transport.py and service.py against real zenoh sessions on loopback (no mocks)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from pomona.common.keys import KeySpace
+from pomona.common.messages import ErrorReply, FsmState, StopReply, StopRequest
+from pomona.common.service import Periodic, run_service, service_parser, transport_config_from_args
+from pomona.common.transport import (
+    LatchedPublisher,
+    Latest,
+    LivenessWatcher,
+    QueryTimeout,
+    RemoteError,
+    ServiceError,
+    ServicesMissing,
+    TransportConfig,
+    TypedPublisher,
+    declare_token,
+    fetch_latest,
+    open_session,
+    query,
+    serve,
+    subscribe,
+)
+
+HERE = Path(__file__).parent
+_n = itertools.count()
+
+
+def robot_id() -> str:
+    return f"t{os.getpid()}x{next(_n)}"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def loopback_pair(**server_extra) -> tuple[zenoh.Session, zenoh.Session, int]:
+    port = free_port()
+    a = open_session(TransportConfig(listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False, **server_extra))
+    b = open_session(TransportConfig(connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False))
+    return a, b, port
+
+
+@pytest.fixture
+def pair():
+    a, b, _ = loopback_pair()
+    yield a, b, KeySpace(robot_id())
+    b.close()
+    a.close()
+
+
+def wait_until(cond, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not met in time")
+        time.sleep(0.02)
+
+
+# --------------------------------------------------------------------------- configuration
+
+def test_config_from_env_covers_every_variable(tmp_path: Path) -> None:
+    files = {n: tmp_path / n for n in ("ca.pem", "me.pem", "me.key", "pw", "users", "z.json5")}
+    for p in files.values():
+        p.write_text("{}\n" if p.suffix == ".json5" else "x\n")
+    files["pw"].write_text("s3cret\nignored\n")
+    env = {"POMONA_ZENOH_MODE": "client", "POMONA_ZENOH_CONNECT": "tls/a:1, tcp/b:2",
+           "POMONA_ZENOH_LISTEN": "tcp/0.0.0.0:7447", "POMONA_ZENOH_MULTICAST": "0",
+           "POMONA_ZENOH_CONFIG": str(files["z.json5"]), "POMONA_ZENOH_TLS_ROOT_CA": str(files["ca.pem"]),
+           "POMONA_ZENOH_TLS_CERT": str(files["me.pem"]), "POMONA_ZENOH_TLS_KEY": str(files["me.key"]),
+           "POMONA_ZENOH_TLS_MTLS": "1", "POMONA_ZENOH_USER": "dash",
+           "POMONA_ZENOH_PASSWORD_FILE": str(files["pw"]), "POMONA_ZENOH_USERS_FILE": str(files["users"])}
+    cfg = TransportConfig.from_env(env)
+    assert (cfg.mode, cfg.connect, cfg.listen, cfg.multicast_scouting) == (
+        "client", ("tls/a:1", "tcp/b:2"), ("tcp/0.0.0.0:7447",), False)
+    assert (cfg.user, cfg.password, cfg.tls_mtls) == ("dash", "s3cret", True)
+    assert "s3cret" not in repr(cfg)
+    z = cfg.to_zenoh()
+    tls = json.loads(z.get_json("transport/link/tls"))
+    assert tls["root_ca_certificate"] == str(files["ca.pem"]) and tls["enable_mtls"] is True
+    assert tls["connect_certificate"] == tls["listen_certificate"] == str(files["me.pem"])
+    auth = json.loads(z.get_json("transport/auth/usrpwd"))
+    assert auth == {"user": "dash", "password": "s3cret", "dictionary_file": str(files["users"])}
+    assert json.loads(z.get_json("mode")) == "client"
+
+
+def test_config_errors_are_clear(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="mode"):
+        TransportConfig.from_env({"POMONA_ZENOH_MODE": "mesh"})
+    with pytest.raises(ValueError, match="POMONA_ZENOH_MULTICAST"):
+        TransportConfig.from_env({"POMONA_ZENOH_MULTICAST": "yes"})
+    with pytest.raises(ValueError, match="together"):
+        TransportConfig.from_env({"POMONA_ZENOH_USER": "u"})
+    with pytest.raises(ValueError, match="tcp/127"):
+        TransportConfig(connect=("127.0.0.1:7447",))
+    with pytest.raises(FileNotFoundError, match="tls_root_ca"):
+        TransportConfig(tls_root_ca=str(tmp_path / "none.pem")).to_zenoh()
+    with pytest.raises(FileNotFoundError, match="POMONA_ZENOH_PASSWORD_FILE"):
+        TransportConfig.from_env({"POMONA_ZENOH_USER": "u", "POMONA_ZENOH_PASSWORD_FILE": "/nonexistent"})
+
+
+def test_command_line_overrides_environment() -> None:
+    args = service_parser("x").parse_args(["--robot-id", "r1", "--zenoh-mode", "client",
+                                           "--connect", "tcp/h:1", "--connect", "tcp/h:2"])
+    cfg = transport_config_from_args(args, env={"POMONA_ZENOH_MODE": "peer", "POMONA_ZENOH_LISTEN": "tcp/l:3"})
+    assert (args.robot_id, cfg.mode, cfg.connect, cfg.listen) == ("r1", "client", ("tcp/h:1", "tcp/h:2"),
+                                                                  ("tcp/l:3",))
+
+
+def test_user_password_authentication(tmp_path: Path) -> None:
+    users = tmp_path / "users.txt"
+    users.write_text("robot:pw-robot\n")
+    port = free_port()
+    ks = KeySpace(robot_id())
+    srv = open_session(TransportConfig(listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False,
+                                       users_file=str(users)))
+    q = serve(srv, ks.arm_stop, StopRequest, lambda r: StopReply(True, "ok"))
+    try:
+        base = TransportConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False)
+        good = open_session(TransportConfig(**{**base.__dict__, "user": "robot", "password": "pw-robot"}))
+        assert query(good, ks.arm_stop, StopRequest(), StopReply, 3.0).stopped
+        good.close()
+        for creds in ({}, {"user": "robot", "password": "wrong"}):
+            with pytest.raises(zenoh.ZError):
+                open_session(TransportConfig(**{**base.__dict__, **creds}))
+    finally:
+        q.undeclare()
+        srv.close()
+
+
+@pytest.mark.slow
+def test_tls_with_a_private_ca(tmp_path: Path) -> None:
+    def run(*cmd: str) -> None:
+        subprocess.run(cmd, cwd=tmp_path, check=True, capture_output=True)
+
+    run("openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem",
+        "-days", "2", "-subj", "/CN=pomona-test-ca")
+    run("openssl", "req", "-newkey", "rsa:2048", "-nodes", "-keyout", "srv.key", "-out", "srv.csr",
+        "-subj", "/CN=localhost")
+    (tmp_path / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    run("openssl", "x509", "-req", "-in", "srv.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+        "-out", "srv.pem", "-days", "2", "-extfile", "ext.cnf")
+    run("openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "other.key", "-out", "other.pem",
+        "-days", "2", "-subj", "/CN=someone-else")
+    port = free_port()
+    ks = KeySpace(robot_id())
+    srv = open_session(TransportConfig(listen=(f"tls/127.0.0.1:{port}",), multicast_scouting=False,
+                                       tls_cert=str(tmp_path / "srv.pem"), tls_key=str(tmp_path / "srv.key")))
+    q = serve(srv, ks.arm_stop, StopRequest, lambda r: StopReply(True, "tls"))
+    try:
+        env = {"POMONA_ZENOH_MODE": "client", "POMONA_ZENOH_CONNECT": f"tls/localhost:{port}",
+               "POMONA_ZENOH_MULTICAST": "0", "POMONA_ZENOH_TLS_ROOT_CA": str(tmp_path / "ca.pem")}
+        cli = open_session(TransportConfig.from_env(env))
+        assert query(cli, ks.arm_stop, StopRequest(), StopReply, 3.0).message == "tls"
+        cli.close()
+        with pytest.raises(zenoh.ZError):  # a CA that did not sign the server's certificate
+            open_session(TransportConfig.from_env({**env, "POMONA_ZENOH_TLS_ROOT_CA": str(tmp_path / "other.pem")}))
+    finally:
+        q.undeclare()
+        srv.close()
+
+
+# --------------------------------------------------------------------------- pub/sub
+
+def test_typed_publish_subscribe_and_latest(pair) -> None:
+    a, b, ks = pair
+    got: list[FsmState] = []
+    errors = []
+    sub = subscribe(b, ks.orchestrator_state, FsmState, got.append, on_error=errors.append)
+    latest = Latest(b, ks.orchestrator_state, FsmState)
+    pub = TypedPublisher(a, ks.orchestrator_state, FsmState)
+    raw_pub = a.declare_publisher(ks.orchestrator_state)
+    time.sleep(0.3)
+    for i in range(5):
+        pub.put(FsmState(stamp_ns=i, state="HOME"))
+    raw_pub.put(b"not msgpack")
+    wait_until(lambda: len(got) == 5 and errors and latest.decode_errors == 1)
+    assert [s.stamp_ns for s in got] == list(range(5))
+    assert latest.get().stamp_ns == 4 and latest.count == 5 and latest.age_s() < 5
+    assert latest.wait(1.0, newer_than=4).stamp_ns == 4
+    with pytest.raises(QueryTimeout):
+        latest.wait(0.1, newer_than=5)
+    with pytest.raises(TypeError, match="FsmState"):
+        pub.put(StopRequest())  # type: ignore[arg-type]
+    for e in (sub, latest, pub, raw_pub):
+        e.undeclare()
+
+
+def test_latched_publisher_serves_late_joiners(pair) -> None:
+    a, b, ks = pair
+    pub = LatchedPublisher(a, ks.orchestrator_state, FsmState)
+    time.sleep(0.2)
+    assert fetch_latest(b, ks.orchestrator_state, FsmState, 1.0) is None
+    pub.put(FsmState(stamp_ns=1, state="INIT"))
+    pub.put(FsmState(stamp_ns=2, state="GET_APPLE_POSE"))
+    late = Latest(b, ks.orchestrator_state, FsmState, initial_timeout_s=2.0)
+    assert late.get() == FsmState(stamp_ns=2, state="GET_APPLE_POSE") and pub.last == late.get()
+    pub.put(FsmState(stamp_ns=3, state="GRASP"))
+    assert late.wait(2.0, newer_than=1).stamp_ns == 3
+    late.undeclare()
+    pub.undeclare()
+
+
+# --------------------------------------------------------------------------- queries
+
+def test_serve_replies_errors_and_keeps_serving(pair) -> None:
+    a, b, ks = pair
+
+    def handler(req: StopRequest) -> StopReply:
+        if req.reason == "refuse":
+            raise ServiceError("not now", code="busy")
+        if req.reason == "bug":
+            raise ZeroDivisionError("oops")
+        return StopReply(stopped=True, message=req.reason)
+
+    q = serve(a, ks.arm_stop, StopRequest, handler)
+    time.sleep(0.2)
+    assert query(b, ks.arm_stop, StopRequest("x"), StopReply, 2.0).message == "x"
+    with pytest.raises(RemoteError) as info:
+        query(b, ks.arm_stop, ErrorReply("a", "b"), StopReply, 2.0)  # wrong request schema
+    assert info.value.code == "bad_request" and "'StopRequest'" in info.value.reply.message
+    with pytest.raises(RemoteError) as info:
+        query(b, ks.arm_stop, StopRequest("refuse"), StopReply, 2.0)
+    assert (info.value.code, info.value.reply.message) == ("busy", "not now")
+    with pytest.raises(RemoteError) as info:
+        query(b, ks.arm_stop, StopRequest("bug"), StopReply, 2.0)
+    assert info.value.code == "internal" and "ZeroDivisionError" in info.value.reply.message
+    assert query(b, ks.arm_stop, StopRequest("still here"), StopReply, 2.0).message == "still here"
+    with pytest.raises(QueryTimeout):
+        query(b, ks.arm_gripper, StopRequest(), StopReply, 0.3)  # nobody serves it
+    q.undeclare()
+
+
+def test_threaded_serve_never_blocks_zenoh(pair) -> None:
+    a, b, ks = pair
+    release = threading.Event()
+    started = threading.Event()
+
+    def slow(req: StopRequest) -> StopReply:
+        started.set()
+        if not release.wait(10.0):
+            raise AssertionError("never released")
+        return StopReply(stopped=True, message="slow done")
+
+    slow_q = serve(a, ks.arm_execute, StopRequest, slow, threaded=True, max_workers=1, max_pending=1)
+    fast_q = serve(a, ks.arm_stop, StopRequest, lambda r: StopReply(True, "fast"))
+    time.sleep(0.2)
+    results: dict[str, object] = {}
+
+    def call(name: str) -> None:
+        try:
+            results[name] = query(b, ks.arm_execute, StopRequest(name), StopReply, 10.0).message
+        except RemoteError as exc:
+            results[name] = exc.code
+
+    first = threading.Thread(target=call, args=("first",))
+    first.start()
+    assert started.wait(5.0)
+    # while the slow handler runs, zenoh still answers other queries on the same session
+    assert query(b, ks.arm_stop, StopRequest(), StopReply, 2.0).message == "fast"
+    second = threading.Thread(target=call, args=("second",))
+    second.start()
+    wait_until(lambda: slow_q._pending.qsize() == 1)
+    call("third")  # one running + one queued: the third is turned away at once
+    assert results["third"] == "busy" and "first" not in results
+    release.set()
+    first.join(10)
+    second.join(10)
+    assert results["first"] == results["second"] == "slow done"
+    assert slow_q.handled == 2
+    fast_q.undeclare()
+    slow_q.undeclare()
+
+
+def test_threaded_undeclare_answers_queued_queries(pair) -> None:
+    a, b, ks = pair
+    gate = threading.Event()
+    q = serve(a, ks.arm_execute, StopRequest, lambda r: (gate.wait(5.0), StopReply(True, ""))[1],
+              threaded=True, max_pending=2)
+    time.sleep(0.2)
+    codes: list[str] = []
+
+    def call() -> None:
+        try:
+            query(b, ks.arm_execute, StopRequest(), StopReply, 5.0)
+            codes.append("ok")
+        except RemoteError as exc:
+            codes.append(exc.code)
+
+    threads = [threading.Thread(target=call) for _ in range(3)]
+    for t in threads:
+        t.start()
+    wait_until(lambda: q._pending.qsize() == 2)
+    stopper = threading.Thread(target=q.undeclare)
+    stopper.start()
+    time.sleep(0.2)
+    gate.set()
+    stopper.join(5)
+    for t in threads:
+        t.join(5)
+    assert sorted(codes) == ["ok", "unavailable", "unavailable"]
+
+
+# --------------------------------------------------------------------------- liveliness
+
+def test_liveness_watcher(pair) -> None:
+    a, b, ks = pair
+    early = declare_token(b, ks.health("camera"))
+    time.sleep(0.2)
+    changes: list[tuple[str, bool]] = []
+    w = LivenessWatcher(a, ks, on_change=lambda s, up: changes.append((s, up)))
+    w.wait_for(["camera"], 3.0)  # history: a token declared before the watcher is seen
+    late = declare_token(b, ks.health("planner"))
+    w.wait_for({"camera", "planner"}, 3.0)
+    with pytest.raises(ServicesMissing) as info:
+        w.wait_for(["camera", "arm", "perception"], 0.3)
+    assert info.value.missing == ("arm", "perception") and "arm, perception" in str(info.value)
+    other = declare_token(b, KeySpace(robot_id()).health("arm"))  # another robot: not ours
+    early.undeclare()
+    w.wait_gone("camera", 3.0)
+    assert w.alive() == {"planner"} and not w.is_alive("arm")
+    assert changes[:2] == [("camera", True), ("planner", True)] and ("camera", False) in changes
+    for e in (late, other, w):
+        e.undeclare()
+
+
+# --------------------------------------------------------------------------- service lifecycle
+
+def _start_echo(ks: KeySpace, port: int, *extra: str) -> subprocess.Popen:
+    env = {**os.environ, "POMONA_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}", "POMONA_ZENOH_MULTICAST": "0"}
+    return subprocess.Popen([sys.executable, str(HERE / "helper_echo_service.py"), "--robot-id", ks.robot_id,
+                             *extra], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_service_process_lifecycle(sig: signal.Signals) -> None:
+    port = free_port()
+    ks = KeySpace(robot_id())
+    me = open_session(TransportConfig(listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False))
+    w = LivenessWatcher(me, ks)
+    proc = _start_echo(ks, port, "--slow-s", "0.2")
+    try:
+        w.wait_for(["echo"], 20.0)
+        assert query(me, ks.arm_stop, StopRequest("hi"), StopReply, 5.0).message == "echo:hi"
+        state = Latest(me, ks.orchestrator_state, FsmState, initial_timeout_s=2.0)
+        n0 = state.wait(3.0).attempts
+        assert state.wait(3.0, newer_than=state.count).attempts > n0  # the Periodic publishes
+        proc.send_signal(sig)
+        w.wait_gone("echo", 5.0)  # the token goes first
+        out, err = proc.communicate(timeout=10)
+        assert proc.returncode == 0, err
+        assert "READY" in out
+        state.undeclare()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        w.undeclare()
+        me.close()
+
+
+@pytest.mark.slow
+def test_service_exit_watchdog_when_release_hangs() -> None:
+    port = free_port()
+    ks = KeySpace(robot_id())
+    me = open_session(TransportConfig(listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False))
+    w = LivenessWatcher(me, ks)
+    proc = _start_echo(ks, port, "--hang-on-exit")
+    try:
+        w.wait_for(["echo"], 20.0)
+        proc.terminate()
+        _, err = proc.communicate(timeout=15)
+        assert proc.returncode == 70 and "shutdown took more than" in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        w.undeclare()
+        me.close()
+
+
+def test_run_service_in_process_and_bad_build(monkeypatch: pytest.MonkeyPatch) -> None:
+    port = free_port()
+    ks = KeySpace(robot_id())
+    argv = ["--robot-id", ks.robot_id, "--listen", f"tcp/127.0.0.1:{port}"]
+    seen: dict[str, object] = {}
+    ticks: list[int] = []
+
+    def build(session, ks_):
+        seen["ks"] = ks_
+        return [Periodic(0.01, lambda: ticks.append(1)), lambda: seen.setdefault("released", True)]
+
+    def ready(ctx):
+        seen["up"] = True
+        wait_until(lambda: len(ticks) > 3)
+        ctx.stop()
+
+    monkeypatch.setenv("POMONA_ZENOH_MULTICAST", "0")
+    assert run_service("t", build, argv, ready=ready) == 0
+    assert seen["ks"] == ks and seen["up"] and seen["released"]
+    with pytest.raises(TypeError, match="neither undeclare"):
+        run_service("t", lambda s, k: [42], argv)
+
+
+def test_a_failing_periodic_task_stops_the_service(monkeypatch: pytest.MonkeyPatch) -> None:
+    argv = ["--robot-id", robot_id(), "--listen", f"tcp/127.0.0.1:{free_port()}"]
+
+    def boom() -> None:
+        raise ZeroDivisionError("tick failed")
+
+    monkeypatch.setenv("POMONA_ZENOH_MULTICAST", "0")
+    assert run_service("t", lambda s, k: [Periodic(0.01, boom)], argv) == 1
