@@ -106,6 +106,7 @@ def metrics(runs: list[SceneRun]) -> dict[str, Any]:
     with_apples = [int(u["n_apples"]) for u in updates if int(u["n_apples"]) > 0]
     robot_s = sum(float(r.summary.get("stats", {}).get("robot_s", 0.0)) for r in runs)
     planning_s = sum(float(r.summary.get("stats", {}).get("planning_s", 0.0)) for r in runs)
+    execute_wall_s = sum(float(r.summary.get("stats", {}).get("execute_wall_s", 0.0)) for r in runs)
     update_s_total = sum(upd_ms) / 1e3
     reachable = sum(r.reachable for r in runs)
     errors = [1e3 * float(a["position_error_m"]) for a in att if a.get("position_error_m") is not None]
@@ -159,6 +160,7 @@ def metrics(runs: list[SceneRun]) -> dict[str, Any]:
         "stage_mean_s": stage,
         "time_split_s": {"robot_time_total": robot_s, "planning_compute_total": planning_s,
                          "scene_update_compute_total": update_s_total,
+                         "twin_execute_wall_total": execute_wall_s,
                          "bench_wall_total": sum(r.wall_s for r in runs)},
     }
 

@@ -9,13 +9,11 @@ one harvest query (start pose -> pre-grasp, approach, retreat) and one box query
 holding the apple) are planned, by the planner (RRT-Connect, direct edge first, shortcutting, optimal
 timing) and by the thesis-like baseline (RRT-Connect, no shortcutting, trapezoidal timing at 0.8).
 
-Every returned trajectory is judged against the twin's ground-truth geometry with exact coal
-primitives (the judge below; unpadded robot shapes from ``common/robot.py``), sampled so that no
-robot point moves more than 2 mm between samples. Hard: trunk, branch, pole, wire, ground, platform,
-box. Apples other than the target and leaves are soft (as in the twin).
-
-"Reachable" (ground truth): a pre-grasp and grasp IK solution exists whose poses and straight approach
-are free of hard ground-truth contact.
+Every returned segment is executed in the twin, in-process (``pomona.sim.judge.execute`` on a
+``pomona.sim.world.World`` of the scene: sub-steps of at most 2 mm rad per joint, every contact
+recorded); hard contacts are trunk, branch, pole, wire, ground, platform, box and the arm itself.
+"Reachable" is the twin's own ground truth (``pomona.sim.reachability``, docs/SCENES.md).
+``GroundTruthJudge`` below is a second, planner-side judge with exact coal primitives (used by tests).
 """
 
 from __future__ import annotations
@@ -252,15 +250,20 @@ def _configs():
                                                                    timing="trapezoid")}
 
 
-def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, progress: bool = True) -> dict:
+def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, progress: bool = True,
+        timeout_s: float = 5.0) -> dict:
     from pomona.services.planner import timing
     from pomona.services.planner.core import PlanFailure, Planner, build_problem
     from pomona.services.planner.scene import build_scene
+    from pomona.sim import judge as sim_judge
     from pomona.sim.generate import START_JOINTS_RAD, generate_scene
+    from pomona.sim.reachability import ReachabilityChecker
+    from pomona.sim.world import World
     from tqdm import tqdm
 
     q_start = np.array(START_JOINTS_RAD)
     per: dict[str, list[dict]] = {k: [] for k in _configs()}
+    reach_ms: list[float] = []
     scene_ms = []
     prepare_ms: dict[str, list[float]] = {}
     for seed in tqdm(seeds, desc="scenes", disable=not progress):
@@ -269,23 +272,24 @@ def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, 
         t0 = time.perf_counter()
         pscene = build_scene(scene_config_for(sc), clouds, apples)
         scene_ms.append((time.perf_counter() - t0) * 1e3)
-        judge = GroundTruthJudge(sc) if judge_on else None
+        world = World(sc) if judge_on else None
+        t_r = time.perf_counter()
+        reach = ({aid: r.reachable for aid, r in ReachabilityChecker(world).check_all().items()}
+                 if world is not None else {})
+        reach_ms.append((time.perf_counter() - t_r) * 1e3)
         ids = [a.apple_id for a in sc.apples][: max_apples or None]
-        reach = {}
         for name, cfg in _configs().items():
             planner = Planner(pscene, cfg)
             prepare_ms.setdefault(name, []).append(planner.prepare())
             for aid in ids:
-                if aid not in reach and judge is not None:
-                    reach[aid] = gt_reachable(judge, planner, aid, q_start)
                 rec = {"seed": seed, "apple_id": aid, "reachable": bool(reach.get(aid, True))}
-                req = PlanRequest(f"{seed}-{aid}", q_start, "apple", apple_id=aid, timeout_s=1.0)
+                req = PlanRequest(f"{seed}-{aid}", q_start, "apple", apple_id=aid, timeout_s=timeout_s)
                 n0, c0 = planner.n_checks, planner.check_time_s
                 t1 = time.perf_counter()
                 try:
                     res = planner.solve(build_problem(req, pscene, cfg))
                     segs = list(res.segments)
-                    breq = PlanRequest(f"{seed}-{aid}-box", segs[-1].positions_rad[-1], "box", timeout_s=1.0,
+                    breq = PlanRequest(f"{seed}-{aid}-box", segs[-1].positions_rad[-1], "box", timeout_s=timeout_s,
                                        options={"held_apple_radius_m": pscene.apples[aid].radius_m})
                     t_apple = (time.perf_counter() - t1) * 1e3
                     bres = planner.solve(build_problem(breq, pscene, cfg))
@@ -311,16 +315,20 @@ def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, 
                     rec["lower_bound_s"] = float(lb)
                     rec["path_length_rad"] = float(sum(np.abs(np.diff(s.positions_rad, axis=0)).sum() for s in segs))
                     rec["limit_violations"] = sum(len(timing.check_limits(s, req.speed_scale)) for s in segs)
-                    if judge is not None:
+                    if world is not None:  # the twin's judge: execute each segment, record every contact
                         hard, soft = set(), set()
                         for s in segs:
-                            r = judge.judge_trajectory(s.positions_rad, f"apple_{aid}")
-                            hard.update(r.hard)
-                            soft.update(r.soft)
+                            world.set_arm(s.positions_rad[0])
+                            jd = sim_judge.execute(world, s)
+                            if not jd.success:
+                                hard.add(f"refused: {jd.message}")
+                            for c in jd.contacts:
+                                (hard if c.hard else soft).add(f"{s.label}:{c.link}~{c.object_name}")
+                        world.set_arm(q_start)
                         rec["gt_hard"] = sorted(hard)
                         rec["gt_soft"] = sorted(soft)
                 per[name].append(rec)
-    return {"per_query": per, "scene_build_ms": scene_ms, "prepare_ms": prepare_ms}
+    return {"per_query": per, "scene_build_ms": scene_ms, "prepare_ms": prepare_ms, "reachability_ms": reach_ms}
 
 
 def summarise(recs: list[dict]) -> dict:
@@ -351,6 +359,34 @@ def summarise(recs: list[dict]) -> dict:
     }
 
 
+def plot(raw: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    for name, colour in (("planner", "tab:green"), ("baseline", "tab:grey")):
+        ok = [r for r in raw["per_query"][name] if r["ok"]]
+        if not ok:
+            continue
+        ax[0].hist([r["plan_ms"] for r in ok], bins=30, alpha=0.6, color=colour, label=f"{name} (n={len(ok)})")
+        ax[1].scatter([r["lower_bound_s"] for r in ok], [r["trajectory_s"] for r in ok], s=12, color=colour,
+                      label=name)
+    ax[0].set_xlabel("plan time per harvest query, incl. box move (ms)")
+    ax[0].set_ylabel("queries")
+    ax[0].legend()
+    lim = ax[1].get_xlim()
+    ax[1].plot(lim, lim, "k--", lw=0.8, label="lower bound")
+    ax[1].plot(lim, [1.3 * v for v in lim], "r:", lw=0.8, label="1.3 x lower bound")
+    ax[1].set_xlabel("lower bound (s)")
+    ax[1].set_ylabel("trajectory duration (s)")
+    ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="pomona bench planner", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -358,13 +394,15 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--out", default="bench_out/planner", help="output folder (planner.json)")
     ap.add_argument("--max-apples", type=int, default=None, help="apples per scene (default all)")
     ap.add_argument("--no-judge", action="store_true", help="skip the ground-truth judge")
+    ap.add_argument("--timeout", type=float, default=5.0, help="PlanRequest.timeout_s per query (s)")
     args = ap.parse_args(argv)
     seeds = parse_seeds(args.seeds)
-    raw = run(seeds, args.max_apples, not args.no_judge)
+    raw = run(seeds, args.max_apples, not args.no_judge, timeout_s=args.timeout)
     out = {"planner": summarise(raw["per_query"]["planner"]),
            "baseline": summarise(raw["per_query"]["baseline"]),
            "scene_build_ms": {"median": float(np.median(raw["scene_build_ms"]))},
            "scene_prepare_ms": {k: float(np.median(v)) for k, v in raw["prepare_ms"].items()},
+           "timeout_s": args.timeout, "load_average_at_end": os.getloadavg(),
            "seeds": seeds, "machine": f"{platform.node()} {platform.processor() or platform.machine()} "
                                       f"{os.cpu_count()} cpus", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     out.update({k: out["planner"][k] for k in ("plan_ms", "success_rate_reachable", "checks_per_s", "trajectory_s",
@@ -373,5 +411,6 @@ def main(argv: list[str]) -> int:
     d.mkdir(parents=True, exist_ok=True)
     (d / "planner.json").write_text(json.dumps(out, indent=2))
     (d / "planner_queries.json").write_text(json.dumps(raw, indent=1, default=str))
+    plot(raw, d / "planner.png")
     print(json.dumps({k: out[k] for k in ("planner", "baseline")}, indent=2))
     return 0

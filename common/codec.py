@@ -219,7 +219,10 @@ def encode(msg: Message, *, compress_images: bool = False) -> bytes:
     """Encode a message to msgpack bytes (optionally JPEG colour / PNG depth)."""
     if not isinstance(msg, Message):
         raise TypeError(f"encode() takes a Message, got {type(msg).__name__}")
-    return msgpack.packb(_message_to_wire(msg, compress_images), use_bin_type=True)
+    try:
+        return msgpack.packb(_message_to_wire(msg, compress_images), use_bin_type=True)
+    except OverflowError:
+        raise ValueError(f"{msg.SCHEMA}: an int field is outside msgpack's range -2**63 .. 2**64-1") from None
 
 
 # --------------------------------------------------------------------------- decoding

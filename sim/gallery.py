@@ -12,9 +12,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
-
 from pomona.common.messages import PixelClass, SimRenderReply, SimRequest
+from tqdm import tqdm
 
 from .generate import generate_scene
 from .server import Twin

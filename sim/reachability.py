@@ -75,11 +75,18 @@ class ReachabilityChecker:
         self.shoulder_world = frames.transform_points(self.T_world_base, shoulder_b[None])[0]
         self.hard = world.built.geoms.hard
 
-    def _ik(self, pos_world: np.ndarray, d_world: np.ndarray, seeds: list[np.ndarray]):
-        p_b = frames.transform_points(self.T_base_world, pos_world[None])[0]
-        d_b = self.T_base_world[:3, :3] @ d_world
-        prob = IkProblem.from_position_and_axis(p_b, d_b, position_tol_m=5e-4, rotation_tol_rad=5e-3,
-                                                max_iterations=60, max_seeds=6)
+    def _ik(self, pos_world: np.ndarray, d_world: np.ndarray, seeds: list[np.ndarray],
+            closing_world: np.ndarray | None = None):
+        """IK for tool_frame at ``pos_world`` approaching along ``d_world``; with ``closing_world``
+        the fingers close along it (tool x = gripper y), otherwise the roll is free."""
+        kw = {"position_tol_m": 5e-4, "rotation_tol_rad": 5e-3, "max_iterations": 60, "max_seeds": 6}
+        if closing_world is None:
+            p_b = frames.transform_points(self.T_base_world, pos_world[None])[0]
+            d_b = self.T_base_world[:3, :3] @ d_world
+            prob = IkProblem.from_position_and_axis(p_b, d_b, **kw)
+        else:
+            T = frames.make_transform(frames.frame_from_z_axis(d_world, closing_world), pos_world)
+            prob = IkProblem.from_world(T, self.T_world_base, **kw)
         return self.solver.solve(prob, seeds, rng=0)
 
     def _collision_free(self, q: np.ndarray, apple_id: int) -> bool:
@@ -100,16 +107,19 @@ class ReachabilityChecker:
         reason = "no_ik"
         try:
             for d in approach_directions(self.tool_start_world, c, self.shoulder_world):
-                g = self._ik(c, d, [self.q_start, np.asarray(rd.NAMED_POSES["home"])])
-                if not g.success:
-                    continue
-                pre = self._ik(c - PREGRASP_M * d, d, [g.q])
-                if not pre.success:
-                    continue
-                reason = "collision"
-                samples = [pre.q + (g.q - pre.q) * t for t in np.linspace(0.0, 1.0, N_APPROACH_SAMPLES + 2)]
-                if all(self._collision_free(q, apple_id) for q in samples):
-                    return Reach(apple_id, True, "", g.q, d)
+                horizontal = np.cross([0.0, 0.0, 1.0], d)
+                rolls = [horizontal, -horizontal, None] if np.linalg.norm(horizontal) > 1e-6 else [None]
+                for closing in rolls:  # fingers closing horizontally first (clear of the twig above)
+                    g = self._ik(c, d, [self.q_start, np.asarray(rd.NAMED_POSES["home"])], closing)
+                    if not g.success:
+                        continue
+                    pre = self._ik(c - PREGRASP_M * d, d, [g.q], closing)
+                    if not pre.success:
+                        continue
+                    reason = "collision"
+                    samples = [pre.q + (g.q - pre.q) * t for t in np.linspace(0.0, 1.0, N_APPROACH_SAMPLES + 2)]
+                    if all(self._collision_free(q, apple_id) for q in samples):
+                        return Reach(apple_id, True, "", g.q, d)
             return Reach(apple_id, False, reason)
         finally:
             w.set_gripper_width(saved_width)

@@ -247,9 +247,14 @@ class World:
             ang = wind.amplitude_rad * math.sin(2 * math.pi * wind.frequency_hz * t_s + 1.7 * k)
             R = frames.rot_x(ang) @ frames.rot_y(0.5 * ang)
             self.model.geom_pos[gids] = (self._geom_pos0[gids] - base) @ R.T + base
-            qR = frames.quat_xyzw_to_wxyz(frames.matrix_to_quat_xyzw(R))
-            for g in gids:
-                mujoco.mju_mulQuat(self.model.geom_quat[g], qR, self._geom_quat0[g])
+            w0, x0, y0, z0 = frames.quat_xyzw_to_wxyz(frames.matrix_to_quat_xyzw(R))
+            q = self._geom_quat0[gids]  # MuJoCo (w, x, y, z); rotate each by R: qR * q
+            w1, x1, y1, z1 = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+            self.model.geom_quat[gids] = np.stack([
+                w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1,
+                w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+                w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1,
+                w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1], axis=1)
             for aid in apple_ids:
                 if not self.apples[aid].picked:
                     self._set_apple_pos(aid, R @ (self._apple_pos0[aid] - base) + base)

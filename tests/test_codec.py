@@ -66,7 +66,7 @@ def test_truncated_encodings_raise_only_message_error(data: st.DataObject) -> No
 _leaf = (st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=6)
          | st.binary(max_size=12))
 _msgpack_values = st.recursive(_leaf, lambda kids: st.lists(kids, max_size=4)
-                               | st.dictionaries(st.text(max_size=6) | st.integers(), kids, max_size=4),
+                               | st.dictionaries(st.text(max_size=6) | st.integers(-(2**63), 2**64 - 1), kids, max_size=4),
                                max_leaves=12)
 
 
@@ -206,6 +206,11 @@ def test_not_bytes_and_not_a_map() -> None:
         peek_schema(pack([1]))
     with pytest.raises(TypeError):
         encode({"_schema": "StopRequest"})  # type: ignore[arg-type]
+
+
+def test_encode_refuses_ints_msgpack_cannot_carry() -> None:
+    with pytest.raises(ValueError, match="FsmState"):
+        encode(m.FsmState(stamp_ns=2**64, state="HOME"))
 
 
 def test_peek_schema() -> None:

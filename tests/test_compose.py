@@ -30,6 +30,7 @@ from pomona.common.transport import LivenessWatcher, ServicesMissing, TransportC
 REPO = Path(__file__).resolve().parents[1]
 COMPOSE = REPO / "docker-compose.yml"
 APP = "/app"  # WORKDIR of the Dockerfile
+SHIPPED_WEIGHTS = "models/pomona_segnet.pt"  # perception's default --weights
 
 
 def _compose() -> dict:
@@ -184,6 +185,9 @@ def test_compose_commands_come_up_and_stop_cleanly(tmp_path: Path) -> None:
         return f"--- {name} ---\n" + logs[name].read_text(errors="replace")[-3000:]
 
     to_run = {n: s for n, s in services.items() if n != "router" and not _gpu_only(s)}
+    perception = to_run["perception"]["command"]
+    if "--weights" not in perception and "oracle" not in perception and not (REPO / SHIPPED_WEIGHTS).exists():
+        pytest.skip(f"compose's perception runs the shipped model, and {SHIPPED_WEIGHTS} is not in this checkout")
     # Start the clients first: with infinite retry, the start order must not matter.
     for name, svc in to_run.items():
         spawn(name, *local_command(name, svc, port, tmp_path))
@@ -195,11 +199,16 @@ def test_compose_commands_come_up_and_stop_cleanly(tmp_path: Path) -> None:
                                            extra_json5={"connect/timeout_ms": -1}))
     watcher = LivenessWatcher(session, ks)
     try:
-        try:
-            watcher.wait_for(to_run, timeout_s=180.0)
-        except ServicesMissing as exc:
-            dead = {n: p.poll() for n, p in procs.items() if p.poll() is not None}
-            pytest.fail(f"not up: {exc.missing}; exited: {dead}\n" + "\n".join(tail(n) for n in exc.missing))
+        deadline = time.monotonic() + 180.0
+        while True:
+            try:
+                watcher.wait_for(to_run, timeout_s=0.5)
+                break
+            except ServicesMissing as exc:
+                dead = {n: p.poll() for n, p in procs.items() if p.poll() is not None}
+                if dead or time.monotonic() > deadline:
+                    pytest.fail(f"not up: {exc.missing}; exited: {dead}\n" +
+                                "\n".join(tail(n) for n in set(exc.missing) | set(dead)))
         # Stop every service (not the router): each must undeclare and close its session promptly.
         t0 = time.monotonic()
         for name in to_run:

@@ -8,6 +8,7 @@ and camera processes is in test_perception_system.py.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import os
@@ -87,25 +88,15 @@ class ScriptedSources:
             o.undeclare()
 
 
-@pytest.fixture(scope="module")
-def session():
-    s = open_session()
-    yield s
-    s.close()
-
-
-@pytest.fixture(scope="module")
-def running(session):
-    robot_id = f"tper{os.getpid()}n{next(_ids)}"
-    ks = KeySpace(robot_id)
-    sources = ScriptedSources(session, ks)
+@contextlib.contextmanager
+def perception_process(session, ks: KeySpace, *args: str):
+    """``pomona perception ARGS`` as its own process; yields once its liveliness token is up."""
     watcher = LivenessWatcher(session, ks)
-    proc = subprocess.Popen([sys.executable, "-m", "pomona.cli", "perception", "--mode", "oracle", "--robot-id",
-                             robot_id, "--capture-timeout", "2"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    proc = subprocess.Popen([sys.executable, "-m", "pomona.cli", "perception", "--robot-id", ks.robot_id, *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        watcher.wait_for(["perception"], 60.0)
-        yield ks, sources, proc
+        watcher.wait_for(["perception"], 90.0)
+        yield proc
     finally:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
@@ -115,9 +106,29 @@ def running(session):
             proc.kill()
             out, _ = proc.communicate()
         watcher.undeclare()
+    assert proc.returncode == 0, out
+
+
+def _new_ks() -> KeySpace:
+    return KeySpace(f"tper{os.getpid()}n{next(_ids)}")
+
+
+@pytest.fixture(scope="module")
+def session():
+    s = open_session()
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def running(session):
+    ks = _new_ks()
+    sources = ScriptedSources(session, ks)
+    try:
+        with perception_process(session, ks, "--mode", "oracle", "--capture-timeout", "2") as proc:
+            yield ks, sources, proc
+    finally:
         sources.close()
-        print(out)
-        assert proc.returncode == 0, out
 
 
 def _update(session, ks) -> SceneUpdateSummary:
@@ -227,32 +238,30 @@ def _weights(tmp_path) -> str:
 
 
 def test_model_mode_runs_the_network_end_to_end(session, tmp_path):
-    robot_id = f"tper{os.getpid()}n{next(_ids)}"
-    ks = KeySpace(robot_id)
+    ks = _new_ks()
     sources = ScriptedSources(session, ks)
-    watcher = LivenessWatcher(session, ks)
-    proc = subprocess.Popen([sys.executable, "-m", "pomona.cli", "perception", "--mode", "model", "--weights",
-                             _weights(tmp_path), "--threads", "1", "--robot-id", robot_id],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        watcher.wait_for(["perception"], 90.0)
-        summary = _update(session, ks)
-        assert summary.success and summary.mode == "model", summary.message
-        assert summary.timings_ms["inference"] > 0
-        n = 0
-        while query(session, ks.perception_apple_pose, ApplePoseRequest(), ApplePoseReply, 5.0).success:
-            n += 1
-        assert n == summary.n_apples
-        sources.serve_frame(_bypass(sources.good, depth=np.zeros_like(sources.good.depth)).encode())
-        _expect_bad_frame(session, ks, "zero everywhere")
+        with perception_process(session, ks, "--mode", "model", "--weights", _weights(tmp_path), "--threads", "1"):
+            summary = _update(session, ks)
+            assert summary.success and summary.mode == "model", summary.message
+            assert summary.timings_ms["inference"] > 0
+            n = 0
+            while query(session, ks.perception_apple_pose, ApplePoseRequest(), ApplePoseReply, 5.0).success:
+                n += 1
+            assert n == summary.n_apples
+            sources.serve_frame(_bypass(sources.good, depth=np.zeros_like(sources.good.depth)).encode())
+            _expect_bad_frame(session, ks, "zero everywhere")
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        try:
-            out, _ = proc.communicate(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, _ = proc.communicate()
-        watcher.undeclare()
         sources.close()
-    assert proc.returncode == 0, out
+
+
+def test_oracle_with_the_twins_frame_needs_no_camera(session):
+    ks = _new_ks()
+    sources = ScriptedSources(session, ks)
+    try:
+        with perception_process(session, ks, "--mode", "oracle", "--oracle-frame", "sim"):
+            summary = _update(session, ks)
+            assert summary.success and summary.n_apples == 3, summary.message
+            assert sources.captures == 0  # the frame came with the twin's labels
+    finally:
+        sources.close()

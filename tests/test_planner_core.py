@@ -200,3 +200,27 @@ def test_bad_problems_raise_with_the_problem(world):
     with pytest.raises(PlanFailure) as ei:
         planner.solve(build_problem(PlanRequest("x", bad_start, "joints", joints_rad=Q_START), ps, cfg))
     assert ei.value.error is PlanError.START_IN_COLLISION
+
+
+def test_edges_certified_by_the_checker_pass_the_validator(world):
+    """Whole-edge checks (coarse + fine levels, Lipschitz-sized steps) never pass an edge that the
+    independent validator, at 4 mm, finds colliding."""
+    _, ps = world
+    chk = Planner(ps).checker(None)
+    val = TrajectoryValidator(ps, None)
+    rng = np.random.default_rng(5)
+    n_free = n_blocked = 0
+    for _ in range(150):
+        q = rng.uniform(rd.lower_limits_rad(), rd.upper_limits_rad())
+        if chk.in_collision(q):
+            continue
+        q1 = np.clip(q + rng.normal(0, 0.4, 6), rd.lower_limits_rad(), rd.upper_limits_rad())
+        path = np.stack([q, q1])
+        if chk.path_free(path):
+            n_free += 1
+            traj = timing.time_linear(path, 0.8, "edge")
+            r = val.validate(traj)
+            assert r.ok, (q, q1, r.hit)
+        else:
+            n_blocked += 1
+    assert n_free > 20 and n_blocked > 5

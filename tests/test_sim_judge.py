@@ -5,8 +5,8 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import pomona.sim  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 import numpy as np
+import pomona.sim  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 import pytest
 from pomona.common import frames
 from pomona.common import robot_description as rd
@@ -54,7 +54,7 @@ def sweep(simple):
 def test_motion_through_branch_is_hard(simple, sweep):
     q0, q1, tool = sweep
     mid = tool[5]
-    branch = BranchSegment("b", "t", tuple(mid - [0, 0, 0.3]), tuple(mid + [0, 0, 0.3]), 0.01)
+    branch = BranchSegment("b", "t", tuple(mid - np.array([0, 0, 0.3])), tuple(mid + np.array([0, 0, 0.3])), 0.01)
     w = World(empty(simple, branches=[branch]))
     j = judge.execute(w, traj([q0, q1]))
     assert j.success
@@ -85,7 +85,7 @@ def test_free_motion_has_no_contacts(simple, sweep):
 def test_thin_wire_is_caught(simple, sweep):
     """A 2 mm wire across the path of a fast swing (1 rad in 0.2 s) is still a hard contact."""
     q0, q1, tool = sweep
-    wire = Wire("w", tuple(tool[5] - [0, 0, 1.0]), tuple(tool[5] + [0, 0, 1.0]), 0.001)
+    wire = Wire("w", tuple(tool[5] - np.array([0, 0, 1.0])), tuple(tool[5] + np.array([0, 0, 1.0])), 0.001)
     w = World(empty(simple, wires=[wire]))
     j = judge.execute(w, traj([q0, q1], 0.2))
     assert [c.object_class for c in j.hard_contacts][:1] == ["wire"]
@@ -113,7 +113,7 @@ def apple_world(simple, offset_gripper_m=(0.0, 0.0, 0.0), radius_m=0.04) -> Worl
     T = w.world_from_tool()
     Tg = w.world_from_gripper()
     c = T[:3, 3] + Tg[:3, :3] @ np.asarray(offset_gripper_m)
-    apple = Apple(0, tuple(c), radius_m, "red", stem_top_m=tuple(c + [0, 0, radius_m + 0.03]))
+    apple = Apple(0, tuple(c), radius_m, "red", stem_top_m=tuple(c + np.array([0, 0, radius_m + 0.03])))
     return World(empty(simple, apples=[apple]))
 
 
@@ -138,7 +138,7 @@ def test_grasp_and_place_in_box(simple):
     w = apple_world(simple)
     assert w.close_gripper().grasped_apple_id == 0
     box = np.asarray(w.scene.station.box.centre_m)
-    T_target = frames.make_transform(frames.frame_from_z_axis([0, 0, -1.0]), box + [0, 0, 0.25])
+    T_target = frames.make_transform(frames.frame_from_z_axis([0, 0, -1.0]), box + np.array([0, 0, 0.25]))
     prob = IkProblem.from_world(T_target, w.world_from_base(), mode="approach", max_seeds=40)
     sol = IkSolver().solve(prob, [w.q_rad])
     assert sol.success
@@ -189,3 +189,21 @@ def test_generated_scenes_have_reachable_and_unreachable():
         r = ReachabilityChecker(World(generate_scene(seed))).check_all()
         counts.append(sum(x.reachable for x in r.values()))
         assert 0 < counts[-1] < len(r)
+
+
+def test_wind_sways_the_tree(simple):
+    calm = World(simple)
+    calm.apply_wind(0.4)
+    assert np.allclose(calm.apple_centre(0), simple.apples[0].centre_m)
+    windy = World(dataclasses.replace(simple, wind=dataclasses.replace(simple.wind, enabled=True)))
+    gid = windy.built.geoms.name.index("branch_0")
+    R0 = windy.data.geom_xmat[gid].reshape(3, 3).copy()
+    moved = []
+    for t in (0.1, 0.4, 0.7):
+        windy.apply_wind(t)
+        moved.append(np.linalg.norm(windy.apple_centre(0) - np.array(simple.apples[0].centre_m)))
+    assert 0.002 < max(moved) < 0.1  # a few cm at 1.3 m height for 0.03 rad
+    # geoms turn with their tree (orientation updated consistently with position)
+    R1 = windy.data.geom_xmat[gid].reshape(3, 3)
+    assert not np.allclose(R0, R1) and np.allclose(R1 @ R1.T, np.eye(3), atol=1e-9)
+    assert not windy.apples[0].picked

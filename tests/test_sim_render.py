@@ -5,8 +5,8 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import pomona.sim  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 import numpy as np
+import pomona.sim  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 import pytest
 from pomona.common import frames
 from pomona.common.messages import PixelClass, SimRequest
@@ -70,7 +70,7 @@ def _check_apples(reply, T_world_cam, scene: Scene) -> int:
             continue  # occluded or too small to judge
         u = K.fx * c_cam[0] / c_cam[2] + K.cx
         v = K.fy * c_cam[1] / c_cam[2] + K.cy
-        assert mask[int(round(v)), int(round(u))], f"apple {a.apple_id}: centre projects outside its mask"
+        assert mask[round(v), round(u)], f"apple {a.apple_id}: centre projects outside its mask"
         vv, uu = np.nonzero(mask & (depth_m > 0))
         z = depth_m[vv, uu]
         pts_cam = np.stack([(uu - K.cx) / K.fx * z, (vv - K.cy) / K.fy * z, z], axis=1)

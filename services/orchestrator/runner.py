@@ -107,11 +107,13 @@ class RunStats:
 
     robot_s: float = 0.0  # executions and gripper motions (simulated robot time in sim)
     planning_s: float = 0.0  # wall time of plan queries
+    execute_wall_s: float = 0.0  # wall time of execute queries (in sim: the twin simulating and judging)
     scene_updates: list[tuple[float, int]] = field(default_factory=list)  # (update_ms, n_apples)
     wall_s: float = 0.0  # from start to the terminal state
 
     def as_dict(self) -> dict:
-        return {"robot_s": self.robot_s, "planning_s": self.planning_s, "wall_s": self.wall_s,
+        return {"robot_s": self.robot_s, "planning_s": self.planning_s, "execute_wall_s": self.execute_wall_s,
+                "wall_s": self.wall_s,
                 "scene_updates": [{"update_ms": u, "n_apples": n} for u, n in self.scene_updates]}
 
 
@@ -406,9 +408,11 @@ class Runner:
                 self._hb_rid = rid
             try:
                 timeout = seg.duration_s * self.cfg.timeouts.execute_factor + self.cfg.timeouts.execute_margin_s
+                t0 = time.perf_counter()
                 rep = query(self.session, self.ks.arm_execute,
                             ExecuteRequest(rid, seg, heartbeat_timeout_s=self.cfg.heartbeat_timeout_s),
                             ExecuteReply, timeout)
+                self.stats.execute_wall_s += time.perf_counter() - t0
             finally:
                 with self._hb_lock:
                     self._hb_rid = None

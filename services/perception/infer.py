@@ -340,20 +340,24 @@ def _onnx_session(path: Path, num_threads: int | None):
 
 
 def benchmark(seg: Segmenter, rgb: np.ndarray, n: int = 30, warmup: int = 3) -> dict[str, float]:
-    """Median and p90 of total / network / post-processing time of :meth:`Segmenter.infer` (ms)."""
+    """Median and p90 of total / network / post-processing wall time of :meth:`Segmenter.infer` (ms),
+    and the median process CPU time (all threads; on a shared machine the better speed estimate)."""
     import time
 
     for _ in range(warmup):
         seg.infer(rgb)
-    total, net, post = [], [], []
+    total, net, post, cpu = [], [], [], []
     for _ in range(n):
         t0 = time.perf_counter()
+        c0 = time.process_time()
         r = seg.infer(rgb)
+        cpu.append(1e3 * (time.process_time() - c0))
         total.append(1e3 * (time.perf_counter() - t0))
         net.append(r.timings_ms["network_ms"])
         post.append(r.timings_ms["postprocess_ms"])
     return {"infer_ms_median": float(np.median(total)), "infer_ms_p90": float(np.percentile(total, 90)),
-            "network_ms_median": float(np.median(net)), "postprocess_ms_median": float(np.median(post)), "n": n}
+            "network_ms_median": float(np.median(net)), "postprocess_ms_median": float(np.median(post)),
+            "cpu_ms_median": float(np.median(cpu)), "n": n}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -88,7 +88,7 @@ class CollisionChecker:
         mesh = static_cell_mesh(scene)
         env_ids.append((gm.addGeometryObject(pin.GeometryObject("static_cell", 0, pin.SE3.Identity(), mesh)), True))
         env_pairs, self_pairs = [], []
-        for name, rid in robot_ids.items():
+        for rid in robot_ids.values():
             for eid, is_platform in env_ids:
                 if not (is_platform and shapes[rid].link in FIXED_LINKS):
                     env_pairs.append((rid, eid))

@@ -46,7 +46,7 @@ class PlannerConfig:
     checker: CheckerConfig = field(default_factory=CheckerConfig)
 
 
-class PlanFailure(Exception):
+class PlanFailure(Exception):  # noqa: N818 (the reply field is "error"; this is the failure)
     def __init__(self, error: PlanError, message: str, problem: object = None) -> None:
         super().__init__(f"{error.value}: {message}")
         self.error = error
@@ -115,7 +115,6 @@ class Planner:
         the queries; returns the time it took (ms). Planning works without it (they are built lazily)."""
         t0 = time.perf_counter()
         ids = list(self.scene.apples) if apple_ids is None else apple_ids
-        self.checker(None)
         for aid in ids:
             a = self.scene.apples[aid]
             g = IkTarget(a.centre_base_m, a.approach_base)

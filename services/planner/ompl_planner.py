@@ -25,7 +25,7 @@ PLANNERS = {
 }
 
 
-class PlanningFailed(RuntimeError):
+class PlanningFailed(RuntimeError):  # noqa: N818
     def __init__(self, message: str, problem: object = None, timeout: bool = False) -> None:
         super().__init__(message)
         self.problem = problem

@@ -85,13 +85,21 @@ class PlannerService:
                 log.warning("scene update rejected: %s", exc)
                 continue
             planner = Planner(scene, self.planner_config)
-            prep_ms = planner.prepare()  # checkers/validators per apple in reach, before the queries come
             with self._plan_lock:
                 self.planner = planner
             self._scene_pub.put(scene.summary())
-            log.info("scene seq %d: %d hard voxels, %d leaf voxels, %d apples, built in %.1f ms, prepared in %.1f ms",
-                     scene.cloud_seq, scene.n_hard_voxels, scene.n_soft_voxels, len(scene.apples), scene.build_ms,
-                     prep_ms)
+            log.info("scene seq %d: %d hard voxels, %d leaf voxels, %d apples, built in %.1f ms", scene.cloud_seq,
+                     scene.n_hard_voxels, scene.n_soft_voxels, len(scene.apples), scene.build_ms)
+            # build the per-apple checkers ahead of the queries, one apple at a time so queries interleave
+            prep_ms = 0.0
+            for aid in list(scene.apples):
+                if self._stop.is_set() or self._dirty.is_set():
+                    break
+                with self._plan_lock:
+                    if self.planner is not planner:
+                        break
+                    prep_ms += planner.prepare([aid])
+            log.debug("scene seq %d: checkers prepared in %.0f ms", scene.cloud_seq, prep_ms)
 
     def handle(self, req: PlanRequest) -> PlanReply:
         t0 = time.perf_counter()
