@@ -123,7 +123,9 @@ def metrics(runs: list[SceneRun]) -> dict[str, Any]:
         for a in r.attempts:
             if a.get("true_apple_id") is not None and a.get("estimated_centre_world_m") is not None:
                 by_apple.setdefault((r.scene, int(a["true_apple_id"])), []).append(a["estimated_centre_world_m"])
-    stds = [np.std(np.asarray(v), axis=0) for v in by_apple.values() if len(v) >= 2]
+    # only distinct estimates count (the tries of one scene update share one estimate)
+    distinct = [np.unique(np.round(np.asarray(v), 6), axis=0) for v in by_apple.values()]
+    stds = [np.std(v, axis=0) for v in distinct if len(v) >= 2]
     rep = None
     if stds:
         s = np.mean(np.asarray(stds), axis=0) * 100.0
@@ -285,7 +287,7 @@ def run_scene(scene: str, *, seed: int | None, scene_file: str | None, mode: str
             "--no-autostart", "--quiet", *extra_orch)
     cfg = StackConfig(robot_id=robot_id, seed=seed, scene_file=scene_file, perception=mode, time_factor=time_factor,
                       orchestrator_args=orch, log_dir=str(out / f"{scene}.logs"),
-                      echo=("orchestrator",) if echo else ())
+                      echo=("orchestrator",) if echo else (), show_health=echo)
     stack = Stack(cfg)
     t0 = time.monotonic()
     stack.start()
@@ -318,6 +320,75 @@ def run_scene(scene: str, *, seed: int | None, scene_file: str | None, mode: str
     return SceneRun(scene, n_apples, reachable, summary, attempts, time.monotonic() - t0, error)
 
 
+def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, order: str, time_factor: float,
+                     timeout_s: float, robot_id: str, echo: bool = False, progress=None) -> list[SceneRun]:
+    """Generated scenes share one station, so one stack serves them all: the twin is reset to each
+    seed (``ks.sim_reset``) and a fresh orchestrator process harvests it. Saves the start-up of
+    five processes per scene; every scene still starts from the twin's fresh state."""
+    import subprocess
+    import sys
+
+    from pomona.common.messages import SimGroundTruth, SimRequest
+    from pomona.common.transport import TransportError, query
+
+    from pomona.launch import Stack, StackConfig, station_flags
+
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = StackConfig(robot_id=robot_id, seed=seeds[0], perception=mode, time_factor=time_factor, orchestrator=False,
+                      log_dir=str(out / "stack.logs"), echo=(), show_health=echo)
+    orch_station = station_flags(cfg).get("orchestrator", ())
+    stack = Stack(cfg)
+    stack.start()
+    runs: list[SceneRun] = []
+    try:
+        missing = stack.wait_healthy(timeout_s=240.0)
+        if missing:
+            raise RuntimeError(f"services not up: {missing} (see {out / 'stack.logs'})")
+        for seed in seeds:
+            scene = f"seed{seed}"
+            records, summary_file = out / f"{scene}.jsonl", out / f"{scene}.summary.json"
+            for f in (records, summary_file):
+                if f.exists():
+                    f.unlink()
+            t0 = time.monotonic()
+            error = ""
+            try:
+                gt = query(stack._session, stack.ks.sim_reset, SimRequest(action="reset", seed=seed), SimGroundTruth,
+                           120.0)
+            except TransportError as exc:
+                runs.append(SceneRun(scene, 0, 0, {}, [], time.monotonic() - t0, f"reset failed: {exc}"))
+                continue
+            cmd = [sys.executable, "-m", "pomona.cli", "orchestrator", "--robot-id", robot_id, "--records", str(records),
+                   "--summary", str(summary_file), "--perceive", policy, "--order", order, "--judge", "--quiet",
+                   "--wait-services-s", "60", *orch_station]
+            with (out / f"{scene}.orchestrator.log").open("w") as fh:
+                proc = subprocess.Popen(cmd, env=stack.env(), stdout=fh, stderr=subprocess.STDOUT)
+                try:
+                    proc.wait(timeout_s)
+                except subprocess.TimeoutExpired:
+                    proc.terminate()
+                    proc.wait(20)
+                    error = f"timeout after {timeout_s:.0f} s"
+            gone = stack.exited()
+            if gone:
+                error = error or f"services exited: {gone}"
+            from pomona.services.orchestrator.records import read_attempts
+
+            attempts = read_attempts(records) if records.exists() else []
+            summary = json.loads(summary_file.read_text()) if summary_file.exists() else {}
+            if not error and summary.get("final_state") != "DONE":
+                error = f"orchestrator ended in {summary.get('final_state')}: {summary.get('detail')}"
+            runs.append(SceneRun(scene, len(gt.apples), sum(1 for a in gt.apples if a.reachable), summary, attempts,
+                                 time.monotonic() - t0, error))
+            if progress is not None:
+                progress(runs)
+            if gone:
+                break
+    finally:
+        stack.stop()
+    return runs
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pomona bench harvest", description=__doc__.splitlines()[0])
     src = p.add_mutually_exclusive_group(required=True)
@@ -330,6 +401,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout-per-scene-s", type=float, default=900.0)
     p.add_argument("--out", required=True)
     p.add_argument("--echo", action="store_true", help="show the orchestrator's live lines")
+    p.add_argument("--restart-per-scene", action="store_true",
+                   help="start the whole stack for every seed (scene files always do)")
     return p
 
 
@@ -355,15 +428,28 @@ def main(argv: list[str] | None = None) -> int:
     per_mode: dict[str, list[dict]] = {}
     t_start = time.monotonic()
     for mode in modes:
-        runs = []
-        bar = tqdm(scenes, desc=f"harvest perception={mode}", unit="scene")
-        for k, (name, seed, file) in enumerate(bar):
-            run = run_scene(name, seed=seed, scene_file=file, mode=mode, out=out / mode, policy=args.policy,
-                            order=args.order, time_factor=args.time_factor, timeout_s=args.timeout_per_scene_s,
-                            robot_id=f"bench{os.getpid()}{mode[0]}{k}", echo=args.echo)
-            runs.append(run)
-            placed = sum(1 for r in runs for a in r.attempts if a.get("placed"))
-            bar.set_postfix(placed=placed, attempts=sum(len(r.attempts) for r in runs), errors=sum(bool(r.error) for r in runs))
+        runs: list[SceneRun] = []
+        bar = tqdm(total=len(scenes), desc=f"harvest perception={mode}", unit="scene")
+
+        def progress(done: list[SceneRun], bar=bar) -> None:
+            bar.n = len(done)
+            bar.set_postfix(placed=sum(1 for r in done for a in r.attempts if a.get("placed")),
+                            attempts=sum(len(r.attempts) for r in done), errors=sum(bool(r.error) for r in done))
+            bar.refresh()
+
+        if args.seeds and not args.restart_per_scene:
+            runs = run_seeds_shared([s for _, s, _ in scenes if s is not None], mode=mode, out=out / mode,
+                                    policy=args.policy, order=args.order, time_factor=args.time_factor,
+                                    timeout_s=args.timeout_per_scene_s, robot_id=f"bench{os.getpid()}{mode}",
+                                    echo=args.echo, progress=progress)
+        else:
+            for k, (name, seed, file) in enumerate(scenes):
+                runs.append(run_scene(name, seed=seed, scene_file=file, mode=mode, out=out / mode, policy=args.policy,
+                                      order=args.order, time_factor=args.time_factor,
+                                      timeout_s=args.timeout_per_scene_s, robot_id=f"bench{os.getpid()}{mode[0]}{k}",
+                                      echo=args.echo))
+                progress(runs)
+        bar.close()
         results[mode] = metrics(runs)
         results[mode]["per_attempt"] = [dict(a, scene=r.scene) for r in runs for a in r.attempts]
         results[mode]["per_scene"] = [{"scene": r.scene, "apples": r.n_apples, "reachable": r.reachable,

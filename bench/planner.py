@@ -289,8 +289,8 @@ def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, 
                 try:
                     res = planner.solve(build_problem(req, pscene, cfg))
                     segs = list(res.segments)
-                    breq = PlanRequest(f"{seed}-{aid}-box", segs[-1].positions_rad[-1], "box", timeout_s=timeout_s,
-                                       options={"held_apple_radius_m": pscene.apples[aid].radius_m})
+                    breq = PlanRequest(f"{seed}-{aid}-box", segs[-1].positions_rad[-1], "box", apple_id=aid,
+                                       timeout_s=timeout_s)
                     t_apple = (time.perf_counter() - t1) * 1e3
                     bres = planner.solve(build_problem(breq, pscene, cfg))
                     segs += bres.segments

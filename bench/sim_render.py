@@ -58,15 +58,15 @@ def main(argv: list[str] | None = None) -> int:
         for k in parts:
             all_t[k] += t[k]
         twin.close()
+    medians = {k: statistics.median(v) for k, v in all_t.items()}
     result = {"command": "pomona bench sim_render " + " ".join(argv or []), "machine": platform.node(),
               "cpu": platform.processor() or platform.machine(), "date": time.strftime("%Y-%m-%d"),
-              "per_scene": per_scene, "median_ms": {k: statistics.median(v) for k, v in all_t.items()}}
+              "per_scene": per_scene, "median_ms": medians}
     print("| seed | geoms | scene update | RGB | depth | labels | noise | whole reply |")
     print("|---|---|---|---|---|---|---|---|")
     for r in per_scene:
         print(f"| {r['seed']} | {r['geoms']} | " + " | ".join(f"{r[k + '_ms']:.0f}" for k in parts) + " |")
-    m = result["median_ms"]
-    print("| all | | " + " | ".join(f"{m[k]:.0f}" for k in parts) + " |")
+    print("| all | | " + " | ".join(f"{medians[k]:.0f}" for k in parts) + " |")
     if args.out:
         Path(args.out).mkdir(parents=True, exist_ok=True)
         (Path(args.out) / "sim_render.json").write_text(json.dumps(result, indent=1))

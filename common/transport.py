@@ -130,10 +130,12 @@ def _existing_file(setting: str, path: str | None) -> None:
 class TransportConfig:
     """How to open a zenoh session. Build with ``TransportConfig.from_env()`` (see the module doc)."""
 
-    mode: str = "peer"
+    # ``None`` leaves the setting to the config file, or to zenoh's default (peer mode,
+    # multicast scouting on) when there is no file: a locked-down file is never overridden.
+    mode: str | None = None
     connect: tuple[str, ...] = ()
     listen: tuple[str, ...] = ()
-    multicast_scouting: bool = True
+    multicast_scouting: bool | None = None
     config_file: str | None = None
     timestamping: bool = True
     extra_json5: dict[str, Any] = field(default_factory=dict)
@@ -146,7 +148,7 @@ class TransportConfig:
     users_file: str | None = None
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
+        if self.mode is not None and self.mode not in MODES:
             raise ValueError(f"zenoh mode must be one of {MODES}, got {self.mode!r}")
         for name in ("connect", "listen"):
             for ep in getattr(self, name):
@@ -205,12 +207,14 @@ class TransportConfig:
         def put(key: str, value: Any) -> None:
             conf.insert_json5(key, json.dumps(value))
 
-        put("mode", self.mode)
+        if self.mode is not None:
+            put("mode", self.mode)
         if self.connect:
             put("connect/endpoints", list(self.connect))
         if self.listen:
             put("listen/endpoints", list(self.listen))
-        put("scouting/multicast/enabled", self.multicast_scouting)
+        if self.multicast_scouting is not None:
+            put("scouting/multicast/enabled", self.multicast_scouting)
         if self.timestamping:
             put("timestamping/enabled", True)
         tls = "transport/link/tls/"

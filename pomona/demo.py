@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     orch = ("--records", str(records), "--summary", str(summary_file), "--perceive", args.perceive)
     cfg = StackConfig(robot_id=f"demo{int(time.time()) % 100000}", seed=args.seed, scene_file=args.scene,
                       perception=args.perception, time_factor=1.0 if args.real_time else 0.0,
-                      orchestrator_args=orch, log_dir=str(out), echo=("orchestrator",))
+                      orchestrator_args=orch, log_dir=str(out), echo=("orchestrator",), show_health=False)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -54,6 +54,7 @@ class StackConfig:
     extra: dict[str, tuple[str, ...]] = field(default_factory=dict)  # more flags per service
     log_dir: str | None = None
     echo: tuple[str, ...] = SERVICE_ORDER  # whose output goes to the console
+    show_health: bool = True  # print a line when a service's liveliness changes
 
     def __post_init__(self) -> None:
         if self.perception not in ("model", "oracle"):
@@ -157,7 +158,7 @@ class Stack:
                            else f"[{name}] {line.rstrip()}")
 
     def _on_health(self, service: str, up: bool) -> None:
-        if self.cfg.echo and (service in self.procs or service in SERVICE_ORDER):
+        if self.cfg.show_health and (service in self.procs or service in SERVICE_ORDER):
             self.print(f"[up] {service} {'UP' if up else 'DOWN'}   up now: {', '.join(self.up())}")
 
     def up(self) -> list[str]:

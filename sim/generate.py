@@ -42,6 +42,15 @@ CANOPY_HALF_DEPTH_M = 0.25
 APPLE_X_SD_M = 0.30
 APPLE_Z_MEAN_M = 1.2
 APPLE_Z_SD_M = 0.30
+N_APPLES = (20, 34)
+
+
+def _v3(v) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _v4(v) -> tuple[float, float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]), float(v[3]))
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -74,7 +83,7 @@ class _Builder:
     def seg(self, tree: str, p0: np.ndarray, p1: np.ndarray, radius: float, kind: str, parent: str | None,
             rgba: tuple[float, float, float, float]) -> str:
         name = f"{tree}_s{len(self.branches)}"
-        self.branches.append(BranchSegment(name, tree, tuple(map(float, p0)), tuple(map(float, p1)), float(radius),
+        self.branches.append(BranchSegment(name, tree, _v3(p0), _v3(p1), float(radius),
                                            kind, parent, rgba))
         if radius <= 0.012:
             self.twigs.append((p0, p1, radius, name))
@@ -118,12 +127,12 @@ class _Builder:
                 q = frames.matrix_to_quat_xyzw(R)
                 rgb = _rgb_from_hsv(self.r(0.20, 0.33), self.r(0.45, 0.85), self.r(0.22, 0.62))
                 self.leaves.append(Leaf(
-                    f"leaf_{len(self.leaves)}", tuple(map(float, centre)),
-                    (half_len, half_len * self.r(0.38, 0.55), 0.0012), tuple(map(float, q)),
+                    f"leaf_{len(self.leaves)}", _v3(centre),
+                    (half_len, half_len * self.r(0.38, 0.55), 0.0012), _v4(q),
                     "ellipsoid" if self.rng.random() < 0.9 else "box", (*rgb, 1.0)))
 
 
-def generate_scene(seed: int, *, n_apples: tuple[int, int] = (20, 34), leaf_density_per_m: float = 85.0) -> Scene:
+def generate_scene(seed: int, *, n_apples: tuple[int, int] = N_APPLES, leaf_density_per_m: float = 85.0) -> Scene:
     """A new orchard row from ``seed`` (same seed, same scene)."""
     if not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
@@ -186,8 +195,8 @@ def generate_scene(seed: int, *, n_apples: tuple[int, int] = (20, 34), leaf_dens
     def make_apple(c: np.ndarray, r: float, stem: np.ndarray, colour: str) -> Apple:
         base = np.array(APPLE_COLOURS[colour][:3])
         rgb = np.clip(base * b.r(0.8, 1.1) + rng.normal(0, 0.03, 3), 0, 1)
-        return Apple(len(apples), tuple(map(float, c)), float(r), colour, (*map(float, rgb), 1.0),
-                     tuple(map(float, stem)), 0.0015)
+        return Apple(len(apples), _v3(c), float(r), colour, (float(rgb[0]), float(rgb[1]), float(rgb[2]), 1.0),
+                     _v3(stem), 0.0015)
 
     while len(apples) < target and tries < 4000:
         tries += 1
@@ -260,7 +269,7 @@ def generate_scene(seed: int, *, n_apples: tuple[int, int] = (20, 34), leaf_dens
     sun_dir = (-math.cos(el) * math.cos(az), -math.cos(el) * math.sin(az), -math.sin(el))
     sun = b.r(0.5, 0.85)
     lighting = Lighting(ambient=(b.r(0.25, 0.4),) * 3, headlight_diffuse=(0.12, 0.12, 0.12),
-                        lights=[Light(tuple(-6.0 * v for v in sun_dir), sun_dir, (sun, sun * 0.97, sun * 0.9),
+                        lights=[Light(_v3([-6.0 * v for v in sun_dir]), sun_dir, (sun, sun * 0.97, sun * 0.9),
                                       (0.15, 0.15, 0.15), True, True)])
     station = Station(base_m=(0.0, 0.0, h), base_yaw_rad=math.pi / 2, start_joints_rad=START_JOINTS_RAD,
                       box=CollectionBox(centre_m=(0.0, -0.36, h + 0.01)))

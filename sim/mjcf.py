@@ -184,8 +184,8 @@ def build_xml(scene: Scene) -> tuple[str, dict[str, tuple[str, str, int]]]:
         x.geom(f"far_tree_{i}", "far_tree", f'type="ellipsoid" pos="{_f(ft.centre_m)}" size="{_f(ft.size_m)}" '
                f'rgba="{_f(ft.rgba)}" material="matte"')
     for p in scene.poles:
-        top = (p.base_m[0], p.base_m[1], p.base_m[2] + p.height_m)
-        x.geom(p.name, "pole", f'type="cylinder" fromto="{_f(p.base_m)} {_f(top)}" size="{p.radius_m}" '
+        pole_top = (p.base_m[0], p.base_m[1], p.base_m[2] + p.height_m)
+        x.geom(p.name, "pole", f'type="cylinder" fromto="{_f(p.base_m)} {_f(pole_top)}" size="{p.radius_m}" '
                f'rgba="{_f(p.rgba)}" material="matte"')
     for w in scene.wires:
         x.geom(w.name, "wire", f'type="capsule" fromto="{_f(w.p0_m)} {_f(w.p1_m)}" size="{w.radius_m}" rgba="{_f(w.rgba)}"')
@@ -197,10 +197,10 @@ def build_xml(scene: Scene) -> tuple[str, dict[str, tuple[str, str, int]]]:
         x.geom(leaf.name, "leaf", f'type="{leaf.shape}" pos="{_f(leaf.centre_m)}" size="{_f(leaf.size_m)}" '
                f'quat="{_f(q)}" rgba="{_f(leaf.rgba)}" material="matte"')
     for a in scene.apples:
-        c = np.asarray(a.centre_m)
+        c_m = np.asarray(a.centre_m)
         top = np.asarray(a.stem_top())
-        d = (top - c) / np.linalg.norm(top - c)
-        start = c + d * (a.radius_m * 0.9)
+        d = (top - c_m) / np.linalg.norm(top - c_m)
+        start = c_m + d * (a.radius_m * 0.9)
         x.geom(f"petiole_{a.apple_id}", "petiole", f'type="cylinder" fromto="{_f(start)} {_f(top)}" '
                f'size="{a.petiole_radius_m}" rgba="0.35 0.30 0.15 1"', apple_id=-1)
     # station: platform, box

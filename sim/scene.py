@@ -337,11 +337,11 @@ def validate(scene: Scene) -> None:
             raise SceneError(f"apples[{i}].colour", f"one of {sorted(APPLE_COLOURS)} (or give rgba)", repr(a.colour))
         if math.dist(a.stem_top(), a.centre_m) <= a.radius_m:
             raise SceneError(f"apples[{i}].stem_top_m", "a point outside the apple")
-    s = scene.sensor
-    if not (0 < s.width <= 4096 and 0 < s.height <= 4096):
+    sensor = scene.sensor
+    if not (0 < sensor.width <= 4096 and 0 < sensor.height <= 4096):
         raise SceneError("sensor", "width and height in 1..4096")
-    positive("sensor.fy_px", s.fy_px)
-    if not 0 <= s.min_range_m < s.max_range_m:
+    positive("sensor.fy_px", sensor.fy_px)
+    if not 0 <= sensor.min_range_m < sensor.max_range_m:
         raise SceneError("sensor", "0 <= min_range_m < max_range_m")
     if len(scene.station.start_joints_rad) != 6:
         raise SceneError("station.start_joints_rad", "6 joint angles")
@@ -390,7 +390,7 @@ def _parse(value: Any, tp: Any, path: str) -> Any:
             raise SceneError(path, "a value", "null")
         inner = [a for a in args if a is not type(None)]
         return _parse(value, inner[0], path)
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return _parse_dataclass(value, tp, path)
     if origin is list:
         if not isinstance(value, list):

@@ -261,8 +261,9 @@ class World:
         mujoco.mj_kinematics(self.model, self.data)
 
     def _tree_geoms(self) -> list[tuple[np.ndarray, np.ndarray, list[int]]]:
-        if hasattr(self, "_tree_cache"):
-            return self._tree_cache
+        cached: list[tuple[np.ndarray, np.ndarray, list[int]]] | None = getattr(self, "_tree_cache", None)
+        if cached is not None:
+            return cached
         trees: dict[str, np.ndarray] = {}
         for b in self.scene.branches:
             if b.kind == "trunk" and b.parent is None:
@@ -270,7 +271,7 @@ class World:
         names = self.built.geoms.name
         gid_of = {n: i for i, n in enumerate(names)}
         bases = list(trees.items())
-        out = []
+        out: list[tuple[np.ndarray, list[int], list[int]]] = []
         for tree, base in bases:
             gids = [gid_of[b.name] for b in self.scene.branches if b.tree == tree]
             out.append((base, gids, []))

@@ -129,3 +129,31 @@ def test_sim_gripper_close_and_open(twin_and_arm):
     assert rep.duration_s == pytest.approx(gripper_motion_s(0.0, rd.gripper_position_from_width(0.05)))
     rep = query(s, ks.arm_gripper, GripperCommand("g2", "open"), GripperReply, 10.0)
     assert rep.success and rep.state.width_m == pytest.approx(rd.GRIPPER_OPEN_WIDTH_M)
+
+
+@pytest.mark.slow
+def test_sim_arm_follows_a_reset_of_the_twin(twin_and_arm):
+    from pomona.common.messages import SimGroundTruth
+
+    s, ks = twin_and_arm
+    q0 = query(s, ks.sim_state, SimRequest(action="state"), SimState, 10.0).joints_rad[:6]
+    target = q0 + np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0])
+    rep = query(s, ks.arm_execute, ExecuteRequest("m", cosine_trajectory(q0, target, n=20)), ExecuteReply, 30.0)
+    assert rep.status == ExecuteStatus.SUCCEEDED
+    query(s, ks.sim_reset, SimRequest(action="reset", seed=5), SimGroundTruth, 60.0)
+    q_reset = query(s, ks.sim_state, SimRequest(action="state"), SimState, 10.0).joints_rad[:6]
+    joints = Latest(s, ks.arm_joint_state, JointState)
+    try:
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            js = joints.get()
+            if js is not None and np.allclose(js.position_rad, q_reset, atol=1e-9):
+                break
+            time.sleep(0.05)
+        assert np.allclose(joints.get().position_rad, q_reset, atol=1e-9)
+        # and it executes from there at once
+        rep = query(s, ks.arm_execute, ExecuteRequest("n", cosine_trajectory(q_reset, q_reset + 0.02, n=10)),
+                    ExecuteReply, 30.0)
+        assert rep.status == ExecuteStatus.SUCCEEDED, rep.message
+    finally:
+        joints.undeclare()

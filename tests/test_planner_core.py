@@ -16,7 +16,7 @@ from pomona.services.planner.scene import build_scene, voxelize
 from pomona.services.planner.validator import TrajectoryValidator, link_poses
 from pomona.sim.generate import START_JOINTS_RAD, generate_scene
 
-SEED = 1003  # held-out scene with reachable apples
+SEED = 1010  # a held-out benchmark scene with reachable apples (the twin says 0, 1, 4, 5, 7, 9, ...)
 Q_START = np.array(START_JOINTS_RAD)
 
 
@@ -130,24 +130,48 @@ def _plan_apple(ps, aid, cfg=None):
     return planner.solve(build_problem(req, ps, cfg))
 
 
+def _twin_hard_contacts(world, segments) -> list[str]:
+    from pomona.sim import judge as sim_judge
+
+    out = []
+    for seg in segments:
+        world.set_arm(seg.positions_rad[0])
+        j = sim_judge.execute(world, seg)
+        assert j.success, j.message
+        out += [f"{seg.label}:{c.link}~{c.object_name}" for c in j.contacts if c.hard]
+    return out
+
+
 @pytest.mark.slow
 def test_returned_trajectories_do_not_collide_in_ground_truth(world):
+    """Every segment (to_pregrasp, approach, retreat, to_box) executed in the twin: no hard contact."""
+    from pomona.sim.reachability import ReachabilityChecker
+    from pomona.sim.world import World
+
     sc, ps = world
-    judge = bench.GroundTruthJudge(sc)
+    w = World(sc)
+    reachable = [aid for aid, r in ReachabilityChecker(w).check_all().items() if r.reachable][:4]
+    assert reachable
     n_ok = 0
-    for aid in ps.apples:
+    planner = Planner(ps)
+    for aid in reachable:
         try:
-            res = _plan_apple(ps, aid)
+            res = planner.solve(build_problem(PlanRequest(f"t-{aid}", Q_START, "apple", apple_id=aid, timeout_s=10.0),
+                                              ps, planner.config))
+            box = planner.solve(build_problem(PlanRequest(f"t-{aid}-box", res.segments[-1].positions_rad[-1], "box",
+                                                          apple_id=aid, timeout_s=10.0), ps, planner.config))
         except PlanFailure:
             continue
         n_ok += 1
-        assert [s.label for s in res.segments] == ["to_pregrasp", "approach", "retreat"]
-        for s in res.segments:
-            r = judge.judge_trajectory(s.positions_rad, f"apple_{aid}")
-            assert r.hard == [], (aid, s.label, r.hard)
+        segs = [*res.segments, *box.segments]
+        assert [s.label for s in segs] == ["to_pregrasp", "approach", "retreat", "to_box"]
+        np.testing.assert_allclose(segs[0].positions_rad[0], Q_START)
+        for a, b in zip(segs[:-1], segs[1:], strict=True):  # segments join up
+            np.testing.assert_allclose(a.positions_rad[-1], b.positions_rad[0], atol=1e-9)
+        for s in segs:
             assert timing.check_limits(s, 0.8) == []
-        np.testing.assert_allclose(res.segments[0].positions_rad[0], Q_START)
-    # NOTE: n_ok is 0 on this scene today (GOAL_IN_COLLISION dominates); see test_..._wire xfail
+        assert _twin_hard_contacts(w, segs) == [], aid
+    assert n_ok >= 2
 
 
 @pytest.mark.slow
@@ -156,14 +180,14 @@ def test_apple_behind_a_wire_is_refused_or_reached_around(world):
 
     sc, ps = world
     reachable = []
-    for aid in ps.apples:
+    for aid in (9, 7, 0, 1):  # plannable in this scene without the wire
         try:
             _plan_apple(ps, aid)
             reachable.append(aid)
+            break
         except PlanFailure:
             pass
-    if not reachable:
-        pytest.xfail("no apple of the test scene is plannable yet (every approach is refused)")
+    assert reachable, "the test scene must have a plannable apple"
     aid = reachable[0]
     apple = sc.apple(aid)
     base = np.array(sc.station.base_m)
@@ -176,14 +200,16 @@ def test_apple_behind_a_wire_is_refused_or_reached_around(world):
     sc2 = dataclasses.replace(sc, wires=[*sc.wires, wire])
     clouds, apples = bench.oracle_perception(sc2)
     ps2 = build_scene(bench.scene_config_for(sc2), clouds, apples)
-    judge = bench.GroundTruthJudge(sc2)
+    from pomona.sim.world import World
+
     try:
         res = _plan_apple(ps2, aid)
     except PlanFailure as exc:
         assert exc.error in (PlanError.GOAL_IN_COLLISION, PlanError.NO_IK, PlanError.NO_PATH)
         return
-    for s in res.segments:  # reached around the wire: no ground-truth contact
-        assert judge.judge_trajectory(s.positions_rad, f"apple_{aid}").hard == []
+    hard = _twin_hard_contacts(World(sc2), res.segments)  # reached around the wire: no hard contact
+    assert hard == []
+    assert not any("test_wire" in h for h in hard)
 
 
 def test_bad_problems_raise_with_the_problem(world):

@@ -13,6 +13,7 @@ from pomona.bench import planner as bench
 from pomona.common.keys import KeySpace
 from pomona.common.messages import (
     AppleList,
+    JointTrajectory,
     LabeledPointCloud,
     PixelClass,
     PlanError,
@@ -59,7 +60,7 @@ def test_service_plans_and_rejects_bad_requests():
                     PlanRequest("s", np.array([0.0, 2.6, -2.6, 0, 0, 0]), "joints", joints_rad=q0), PlanReply, 5.0)
         assert rep.error is PlanError.START_IN_COLLISION
         # a scene update: oracle clouds of a twin scene; then plan to an apple
-        sc = generate_scene(1003)
+        sc = generate_scene(1010)
         clouds, apples = bench.oracle_perception(sc)
         pubs = {}
         for c in clouds:
@@ -72,16 +73,20 @@ def test_service_plans_and_rejects_bad_requests():
         while s.n_apples != len(sc.apples) and time.monotonic() < end:  # clouds and apples arrive apart
             s = summary.wait(20.0, newer_than=summary.count)
         assert s.n_apples == len(sc.apples) and s.n_hard_voxels > 1000
-        results = []
-        for a in sc.apples:
-            rep = query(session, ks.planner_plan, PlanRequest(f"x{a.apple_id}", q0, "apple", apple_id=a.apple_id),
-                        PlanReply, 10.0)
-            results.append(rep)
-            if rep.success:
-                assert [g.label for g in rep.segments] == ["to_pregrasp", "approach", "retreat"]
-                break
-            assert rep.error in (PlanError.NO_IK, PlanError.GOAL_IN_COLLISION, PlanError.NO_PATH, PlanError.TIMEOUT)
-        # NOTE: on this scene no apple is plannable yet (see the report); only the error flow is checked
+        traj = Latest(session, ks.planner_trajectory, JointTrajectory)
+        rep = query(session, ks.planner_plan, PlanRequest("x9", q0, "apple", apple_id=9, timeout_s=10.0),
+                    PlanReply, 30.0)
+        assert rep.success, rep.message
+        assert [g.label for g in rep.segments] == ["to_pregrasp", "approach", "retreat"]
+        np.testing.assert_allclose(rep.segments[0].positions_rad[0], q0)
+        assert traj.wait(5.0).label in ("to_pregrasp", "approach", "retreat")
+        rep = query(session, ks.planner_plan, PlanRequest("b9", rep.segments[-1].positions_rad[-1], "box",
+                                                          apple_id=9, timeout_s=10.0), PlanReply, 30.0)
+        assert rep.success and [g.label for g in rep.segments] == ["to_box"], rep.message
+        # an apple out of reach: a clear refusal
+        far = max(sc.apples, key=lambda a: np.linalg.norm(np.array(a.centre_m) - np.array(sc.station.base_m)))
+        rep = query(session, ks.planner_plan, PlanRequest("f", q0, "apple", apple_id=far.apple_id), PlanReply, 30.0)
+        assert not rep.success and rep.error is PlanError.NO_IK and f"apple {far.apple_id}" in rep.message
     finally:
         session.close()
         proc.terminate()

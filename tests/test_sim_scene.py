@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pomona.sim  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
@@ -41,10 +42,13 @@ def test_generated_content(scene7):
     assert all(0.03 <= a.radius_m <= 0.05 for a in s.apples)
     assert {a.colour for a in s.apples} <= {"red", "green", "yellow"}
     # some apples touch (clusters): centre distance equals the sum of radii
-    touching = [(a, b) for i, a in enumerate(s.apples) for b in s.apples[i + 1:]
-                if abs(sum((x - y) ** 2 for x, y in zip(a.centre_m, b.centre_m, strict=True)) ** 0.5
-                       - a.radius_m - b.radius_m) < 1e-6]
-    assert touching or any(len(generate_scene(k).apples) for k in (1, 2))
+    def touching(scene):
+        return [(a, b) for i, a in enumerate(scene.apples) for b in scene.apples[i + 1:]
+                if abs(math.dist(a.centre_m, b.centre_m) - a.radius_m - b.radius_m) < 1e-6]
+    assert touching(s)
+    # and no two apples overlap
+    assert all(math.dist(a.centre_m, b.centre_m) >= a.radius_m + b.radius_m - 1e-6
+               for i, a in enumerate(s.apples) for b in s.apples[i + 1:])
     n_geoms = mjcf.build_model(s).model.ngeom
     assert 1000 <= n_geoms <= 3500, n_geoms
 

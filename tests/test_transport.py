@@ -291,8 +291,14 @@ def test_threaded_serve_never_blocks_zenoh(pair) -> None:
 def test_threaded_undeclare_answers_queued_queries(pair) -> None:
     a, b, ks = pair
     gate = threading.Event()
-    q = serve(a, ks.arm_execute, StopRequest, lambda r: (gate.wait(5.0), StopReply(True, ""))[1],
-              threaded=True, max_pending=2)
+    started = threading.Event()
+
+    def handler(_req: StopRequest) -> StopReply:
+        started.set()
+        gate.wait(5.0)
+        return StopReply(True, "")
+
+    q = serve(a, ks.arm_execute, StopRequest, handler, threaded=True, max_pending=2)
     time.sleep(0.2)
     codes: list[str] = []
 
@@ -304,9 +310,11 @@ def test_threaded_undeclare_answers_queued_queries(pair) -> None:
             codes.append(exc.code)
 
     threads = [threading.Thread(target=call) for _ in range(3)]
-    for t in threads:
+    threads[0].start()
+    wait_until(started.is_set)  # the worker holds the first query...
+    for t in threads[1:]:
         t.start()
-    wait_until(lambda: q._pending.qsize() == 2)
+    wait_until(lambda: q._pending.qsize() == 2)  # ...and the other two wait in the queue
     stopper = threading.Thread(target=q.undeclare)
     stopper.start()
     time.sleep(0.2)

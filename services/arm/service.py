@@ -87,6 +87,10 @@ class ArmService:
             return ExecuteReply(rid, ExecuteStatus.REFUSED,
                                 f"busy: trajectory {self.slot.owner!r} is executing; never two at once")
         try:
+            try:
+                self.driver.refresh()
+            except DriverError as exc:
+                return ExecuteReply(rid, ExecuteStatus.REFUSED, f"driver: cannot read the arm state: {exc}")
             current = self.driver.read_joints().position_rad
             try:
                 check_trajectory(req.trajectory, current, config=self.safety)

@@ -239,9 +239,13 @@ class Runner:
                 continue
             self._event_pub.put(FsmEvent(_now_ns(), ev.name, getattr(ev, "message", "") or "", "orchestrator"))
             self.machine, cmds = fsm.step(self.machine, ev)
+            for c in cmds:  # records first: they close the try that this transition ended
+                if isinstance(c, fsm.RecordAttempt):
+                    self._dispatch(c)
             self._publish_state(event=ev.name)
             for c in cmds:
-                self._dispatch(c)
+                if not isinstance(c, fsm.RecordAttempt):
+                    self._dispatch(c)
         self.stats.wall_s = time.monotonic() - self._t0
         return self.machine
 

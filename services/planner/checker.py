@@ -58,9 +58,10 @@ class CollisionChecker:
     """Collision checker for one scene and one target apple (which is left out of the obstacles)."""
 
     def __init__(self, scene: PlanningScene, target_apple_id: int | None = None,
-                 config: CheckerConfig | None = None) -> None:
+                 config: CheckerConfig | None = None, soft_apple_ids: tuple[int, ...] = ()) -> None:
         self.scene = scene
         self.target_apple_id = target_apple_id
+        self.soft_apple_ids = soft_apple_ids  # apples left out besides the target (treated as soft)
         self.config = config or CheckerConfig()
         self.model = _model()
         self.data = self.model.createData()
@@ -80,7 +81,7 @@ class CollisionChecker:
             octree = coal.makeOctree(np.ascontiguousarray(voxels, dtype=np.float64), res)
             env_ids.append((gm.addGeometryObject(pin.GeometryObject("hard_voxels", 0, pin.SE3.Identity(), octree)),
                             False))
-        apple_voxels = apple_occupancy(scene, target_apple_id)
+        apple_voxels = apple_occupancy(scene, (target_apple_id, *soft_apple_ids))
         if apple_voxels.shape[0]:
             octree = coal.makeOctree(np.ascontiguousarray(apple_voxels), scene.config.apple_resolution_m)
             env_ids.append((gm.addGeometryObject(pin.GeometryObject("apples", 0, pin.SE3.Identity(), octree)),
@@ -216,11 +217,11 @@ class CollisionChecker:
         return self.path_free(np.stack([np.asarray(qa, float), np.asarray(qb, float)]))
 
 
-def apple_occupancy(scene: PlanningScene, target_apple_id: int | None) -> np.ndarray:
+def apple_occupancy(scene: PlanningScene, left_out: tuple[int | None, ...]) -> np.ndarray:
     """Centres of the voxels (``apple_resolution_m``) that intersect a non-target apple sphere (exact
     voxel-vs-sphere test) or may intersect its petiole (centre within radius + half a voxel diagonal).
     Duplicates between apples are harmless to the octree."""
-    parts = [single_apple_occupancy(scene, aid) for aid in scene.apples if aid != target_apple_id]
+    parts = [single_apple_occupancy(scene, aid) for aid in scene.apples if aid not in left_out]
     return np.concatenate(parts) if parts else np.zeros((0, 3))
 
 

@@ -36,13 +36,15 @@ from pomona.services.planner.validator import TrajectoryValidator
 class PlannerConfig:
     backoff_m: float = 0.10  # pre-grasp distance from the grasp along -approach
     approach_cone_deg: float = 30.0  # if the given approach axis fails, try axes tilted up to this
+    # apples touching the target (surface gap below this) are soft during the approach and the retreat
+    # only: the fingers must brush them to reach into a cluster; the free-space moves still avoid them
+    cluster_gap_m: float = 0.01
     n_ik_random_seeds: int = 12
     simplify: bool = True  # OMPL simplifySolution + our shortcut (off for the thesis baseline)
     direct_first: bool = True  # try the straight joint-space edge before calling OMPL
     timing: str = "optimal"  # optimal (per-edge optimal / TOPP-RA) | trapezoid (thesis baseline)
     validate: bool = True
     validator_resolution_m: float = 0.004
-    held_apple_radius_m: float = 0.045  # radius assumed for the apple on retreat and to the box
     checker: CheckerConfig = field(default_factory=CheckerConfig)
 
 
@@ -96,18 +98,27 @@ class Planner:
         self._checkers: dict[tuple[int | None, float], CollisionChecker] = {}
         self._validators: dict[tuple[int | None, float], TrajectoryValidator] = {}
 
-    def checker(self, target: int | None, held_r: float = 0.0) -> CollisionChecker:
-        key = (target, held_r)
+    def cluster_mates(self, apple_id: int) -> tuple[int, ...]:
+        """Apples whose surface is within ``cluster_gap_m`` of this one's (touching clusters)."""
+        a = self.scene.apples[apple_id]
+        return tuple(sorted(
+            b.apple_id for b in self.scene.apples.values() if b.apple_id != apple_id
+            and np.linalg.norm(b.centre_base_m - a.centre_base_m) - a.radius_m - b.radius_m < self.config.cluster_gap_m))
+
+    def checker(self, target: int | None, held_r: float = 0.0, cluster_soft: bool = False) -> CollisionChecker:
+        """The checker leaving out ``target`` (and, with ``cluster_soft``, the apples touching it)."""
+        key = (target, held_r, cluster_soft)
         if key not in self._checkers:
             cfg = CheckerConfig(**{**self.config.checker.__dict__, "attached_radius_m": held_r})
-            self._checkers[key] = CollisionChecker(self.scene, target, cfg)
+            soft = self.cluster_mates(target) if (cluster_soft and target is not None) else ()
+            self._checkers[key] = CollisionChecker(self.scene, target, cfg, soft)
         return self._checkers[key]
 
-    def validator(self, target: int | None, held_r: float = 0.0) -> TrajectoryValidator:
-        key = (target, held_r)
+    def validator(self, target: int | None, held_r: float = 0.0, soft: tuple[int, ...] = ()) -> TrajectoryValidator:
+        key = (target, held_r, soft)
         if key not in self._validators:
             self._validators[key] = TrajectoryValidator(self.scene, target, held_r,
-                                                        self.config.validator_resolution_m)
+                                                        self.config.validator_resolution_m, soft)
         return self._validators[key]
 
     def prepare(self, apple_ids: list[int] | None = None) -> float:
@@ -121,10 +132,12 @@ class Planner:
             if out_of_reach(g, margin_m=0.1):
                 continue
             self.checker(aid)
-            self.checker(aid, round(a.radius_m, 4))
+            self.checker(aid, cluster_soft=True)
+            self.checker(aid, round(a.radius_m, 4), cluster_soft=True)
             if self.config.validate:
                 self.validator(aid)
-                self.validator(aid, round(a.radius_m, 4))
+                self.validator(aid, 0.0, self.cluster_mates(aid))
+                self.validator(aid, round(a.radius_m, 4), self.cluster_mates(aid))
         return (time.perf_counter() - t0) * 1e3
 
     @property
@@ -173,9 +186,15 @@ class Planner:
         info: dict[str, float] = {}
         tm: dict[str, float] = {}
         q0 = np.asarray(req.start_rad, float)
-        target = req.apple_id if req.target_kind == "apple" else None
-        held = float((req.options or {}).get("held_apple_radius_m", 0.0))
-        chk = self.checker(target, held if req.target_kind != "apple" else 0.0)
+        # an apple target is left out of the obstacles; for the other targets apple_id names the apple
+        # being held (it has left the tree): it is left out too, and rides at tool_frame as a sphere
+        target = req.apple_id if req.apple_id in self.scene.apples else None
+        held = 0.0
+        if req.target_kind != "apple":
+            held = float((req.options or {}).get("held_apple_radius_m", 0.0))
+            if held == 0.0 and target is not None:
+                held = round(self.scene.apples[target].radius_m, 4)
+        chk = self.checker(target, held)
         if chk.in_collision(q0):
             pairs = chk.colliding_pairs(q0) if chk.within_limits(q0) else [("joint", "limit")]
             raise PlanFailure(PlanError.START_IN_COLLISION, f"start collides: {pairs[:4]}", problem)
@@ -225,7 +244,7 @@ class Planner:
         if cfg.validate:
             t2 = time.perf_counter()
             for (label, c, _), seg in zip(paths, segs, strict=True):
-                v = self.validator(c.target_apple_id, c.config.attached_radius_m)
+                v = self.validator(c.target_apple_id, c.config.attached_radius_m, c.soft_apple_ids)
                 r = v.validate(seg)
                 info["validator_samples"] = info.get("validator_samples", 0) + r.n_samples
                 if not r.ok:
@@ -240,10 +259,13 @@ class Planner:
                      info: dict[str, float], deadline: float) -> list[tuple[str, CollisionChecker, np.ndarray]]:
         cfg, req = problem.config, problem.request
         apple = self.scene.apples[req.apple_id]
-        held_chk = self.checker(apple.apple_id, round(apple.radius_m, 4))
+        line_chk = self.checker(apple.apple_id, cluster_soft=True)
+        held_chk = self.checker(apple.apple_id, round(apple.radius_m, 4), cluster_soft=True)
         vmax = rd.velocity_limits_rad_s()
         n_ik = n_coll = 0
         last: PlanFailure | None = None
+        if out_of_reach(IkTarget(apple.centre_base_m, apple.approach_base)):
+            raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id} is out of reach", problem)
         rng = np.random.default_rng(zlib.crc32(req.request_id.encode()) + 1)
         found: list[np.ndarray] = []
         for k, axis in enumerate(approach_axes(apple.approach_base, cfg.approach_cone_deg)):
@@ -268,7 +290,7 @@ class Planner:
                 line = straight_line(self.ik, q_pre, pre, grasp)
                 if line is None:
                     continue
-                if not chk.path_free(line):
+                if not line_chk.path_free(line):
                     n_coll += 1
                     info["approach_collides"] = info.get("approach_collides", 0) + 1
                     continue
@@ -287,7 +309,7 @@ class Planner:
                     continue
                 info["approach_tilt_deg"] = float(np.degrees(np.arccos(np.clip(
                     axis @ apple.approach_base / np.linalg.norm(apple.approach_base), -1, 1))))
-                return [("to_pregrasp", chk, path), ("approach", chk, line),
+                return [("to_pregrasp", chk, path), ("approach", line_chk, line),
                         ("retreat", held_chk, line[::-1].copy())]
         if last is not None:
             raise last

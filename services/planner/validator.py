@@ -135,7 +135,7 @@ class TrajectoryValidator:
     """
 
     def __init__(self, scene: PlanningScene, target_apple_id: int | None = None, attached_radius_m: float = 0.0,
-                 resolution_m: float = 0.004) -> None:
+                 resolution_m: float = 0.004, soft_apple_ids: tuple[int, ...] = ()) -> None:
         from scipy.spatial import cKDTree
 
         self.resolution_m = resolution_m
@@ -143,7 +143,7 @@ class TrajectoryValidator:
         self.tree = cKDTree(self.points) if len(self.points) else None
         prims: list[tuple[str, fcl.CollisionObject, np.ndarray, np.ndarray, bool]] = []  # name, obj, lo, hi, cell
         for a in scene.apples.values():
-            if a.apple_id == target_apple_id:
+            if a.apple_id == target_apple_id or a.apple_id in soft_apple_ids:
                 continue
             r = a.radius_m
             prims.append((f"apple_{a.apple_id}", fcl.CollisionObject(fcl.Sphere(r), fcl.Transform(a.centre_base_m)),

@@ -71,5 +71,8 @@ class ArmDriver(abc.ABC):
     def stop(self) -> None:
         """Stop any motion now (called from another thread than ``execute``)."""
 
+    def refresh(self) -> None:  # noqa: B027 (optional hook)
+        """Re-read the state from the arm before a motion is checked (sim: the twin may have been reset)."""
+
     def close(self) -> None:  # noqa: B027 (optional hook)
         """Release connections."""

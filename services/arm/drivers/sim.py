@@ -10,7 +10,9 @@ whole motion. ``time_factor`` 0 runs as fast as the twin can, 1 in real time.
 from __future__ import annotations
 
 import itertools
+import logging
 import threading
+import time
 
 import numpy as np
 import zenoh
@@ -38,6 +40,8 @@ from .base import (
     JointReading,
     StopCheck,
 )
+
+log = logging.getLogger("pomona.arm.sim")
 
 
 def split_trajectory(traj: JointTrajectory, chunk_s: float) -> list[JointTrajectory]:
@@ -80,11 +84,32 @@ class SimDriver(ArmDriver):
         self.chunk_s = chunk_s
         self.timeout_s = timeout_s
         self._lock = threading.Lock()
+        self._busy = False
+        self._synced_at = 0.0
+        self.sync_period_s = 0.5
+        self._sync()
+
+    def _sync(self) -> None:
+        """Take the arm and gripper state from the twin (it may have been reset to another scene)."""
         state = self._state()
-        self._joints = np.asarray(state.joints_rad, dtype=float)[:6].copy()
         width = float(state.gripper_width_m)
-        self._gripper = GripperReading(rd.gripper_position_from_width(width), width, False,
-                                       state.grasped_apple_id is not None)
+        with self._lock:
+            self._joints = np.asarray(state.joints_rad, dtype=float)[:6].copy()
+            self._gripper = GripperReading(rd.gripper_position_from_width(width), width, False,
+                                           state.grasped_apple_id is not None)
+            self._synced_at = time.monotonic()
+
+    def refresh(self) -> None:
+        self._sync()
+
+    def _maybe_sync(self) -> None:
+        with self._lock:
+            due = not self._busy and time.monotonic() - self._synced_at > self.sync_period_s
+        if due:
+            try:
+                self._sync()
+            except DriverError as exc:  # keep the last known state; the next execute fails loudly
+                log.warning("state sync with the twin failed: %s", exc)
 
     def _state(self) -> SimState:
         try:
@@ -93,6 +118,7 @@ class SimDriver(ArmDriver):
             raise DriverError(f"the twin does not answer {self._ks.sim_state} (is `pomona sim` running?): {exc}") from exc
 
     def read_joints(self) -> JointReading:
+        self._maybe_sync()
         with self._lock:
             q = self._joints.copy()
         return JointReading(q, np.zeros(6), np.zeros(6))
@@ -102,6 +128,16 @@ class SimDriver(ArmDriver):
             return self._gripper
 
     def execute(self, trajectory: JointTrajectory, should_stop: StopCheck) -> ExecutionResult:
+        with self._lock:
+            self._busy = True
+        try:
+            return self._execute(trajectory, should_stop)
+        finally:
+            with self._lock:
+                self._busy = False
+                self._synced_at = time.monotonic()
+
+    def _execute(self, trajectory: JointTrajectory, should_stop: StopCheck) -> ExecutionResult:
         contacts: list[Contact] = []
         elapsed = 0.0
         touching: set[tuple[str, str]] = set()  # contacts of the previous chunk
