@@ -12,7 +12,9 @@ Every service is a zenoh client of the router: robot-side services connect to
 ``tcp/127.0.0.1:7447`` in their namespace, perception connects across the link to
 ``tcp/10.231.n.2:7447``, and the console to ``tcp/10.231.n.6:7447``. The leases are short
 (``lease_ms``), so a link that goes down is noticed in about that time (zenoh's default is
-10 s) and liveliness tokens across it vanish; clients retry forever and come back.
+10 s) and liveliness tokens across it vanish; clients retry forever and come back. Shared
+memory is off (the namespaces share ``/dev/shm``; two hosts would not), so every byte
+between the namespaces really crosses the veth.
 
 :class:`TwoHosts` creates everything and removes it again (``with TwoHosts() as hosts:``),
 also when the body raises. :class:`NetnsStack` runs ``pomona up``'s processes
@@ -154,7 +156,10 @@ class TwoHosts:
         return f"tcp/{self.robot_console_ip}:{ROUTER_PORT}"
 
     def _zenoh_common(self) -> dict:
-        return {"transport": {"link": {"tx": {"lease": self.lease_ms, "keep_alive": 4}}},
+        # Shared memory off: namespaces share /dev/shm, so zenoh would hand large payloads over
+        # shared memory and only a descriptor would cross the veth. Two real hosts cannot.
+        return {"transport": {"link": {"tx": {"lease": self.lease_ms, "keep_alive": 4}},
+                              "shared_memory": {"enabled": False}},
                 "scouting": {"multicast": {"enabled": False}}}
 
     def client_config_file(self, endpoint: str) -> Path:

@@ -359,6 +359,38 @@ def summarise(recs: list[dict]) -> dict:
     }
 
 
+def checker_microbench(seed: int, n: int = 3000) -> dict:
+    """Collision checks per second on one scene: coal one call per configuration, coal batched (one call
+    for all, as an edge check does), and the independent python-fcl/KD-tree validator, on the same
+    random configurations (uniform in the joint limits, about half of them colliding)."""
+    from pomona.common import robot_description as rd
+    from pomona.services.planner.core import Planner
+    from pomona.services.planner.scene import build_scene
+    from pomona.services.planner.validator import TrajectoryValidator
+    from pomona.sim.generate import generate_scene
+
+    sc = generate_scene(seed)
+    clouds, apples = oracle_perception(sc)
+    ps = build_scene(scene_config_for(sc), clouds, apples)
+    chk = Planner(ps).checker(None)
+    qs = np.random.default_rng(0).uniform(rd.lower_limits_rad(), rd.upper_limits_rad(), (n, 6))
+    t0 = time.perf_counter()
+    single = [chk.in_collision(q) for q in qs]
+    t1 = time.perf_counter()
+    import pinocchio as pin
+
+    batch = pin.computeCollisionsInParallel(1, chk.pool, np.asfortranarray(qs.T), True, False)
+    t2 = time.perf_counter()
+    val = TrajectoryValidator(ps, None)
+    t3 = time.perf_counter()
+    val.hits(qs[: n // 3])  # batched FK + KD-tree + fcl on bounding-box overlaps
+    t4 = time.perf_counter()
+    return {"seed": seed, "configs": n, "colliding_fraction": float(np.mean(single)),
+            "coal_single_per_s": n / (t1 - t0), "coal_batched_per_s": n / (t2 - t1),
+            "batch_agrees_with_single": bool(np.array_equal(np.asarray(batch, bool), np.asarray(single, bool))),
+            "validator_per_s": (n // 3) / (t4 - t3), "hard_voxels": ps.n_hard_voxels}
+
+
 def plot(raw: dict, path: Path) -> None:
     import matplotlib
 
@@ -405,6 +437,7 @@ def main(argv: list[str]) -> int:
            "timeout_s": args.timeout, "load_average_at_end": os.getloadavg(),
            "seeds": seeds, "machine": f"{platform.node()} {platform.processor() or platform.machine()} "
                                       f"{os.cpu_count()} cpus", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
+    out["checker_microbench"] = checker_microbench(seeds[0])
     out.update({k: out["planner"][k] for k in ("plan_ms", "success_rate_reachable", "checks_per_s", "trajectory_s",
                                                "lower_bound_ratio", "ground_truth_collisions")})
     d = Path(args.out)

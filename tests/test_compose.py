@@ -23,7 +23,6 @@ from pathlib import Path
 
 import pytest
 import yaml
-
 from pomona.common.keys import KeySpace
 from pomona.common.transport import LivenessWatcher, ServicesMissing, TransportConfig, open_session
 

@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -22,7 +23,7 @@ from pomona.common.messages import (
     SimGroundTruth,
     SimRequest,
 )
-from pomona.common.transport import LivenessWatcher, fetch_latest, open_session, query
+from pomona.common.transport import LivenessWatcher, fetch_latest, open_session, query, subscribe
 from pomona.services.orchestrator.records import read_attempts
 
 from pomona.launch import SERVICE_ORDER, Stack, StackConfig
@@ -49,12 +50,21 @@ def test_whole_stack_harvests_a_seeded_scene_into_the_box(tmp_path):
         reachable = [a for a in before.apples if a.reachable]
         assert reachable, "the seeded scene must have reachable apples"
         assert not any(a.in_box for a in before.apples)
-        query(s, stack.ks.orchestrator_command, OrchestratorCommand("start"), OrchestratorReply, 10.0)
+        # a late joiner gets the orchestrator's current state from its latched publisher
+        idle = fetch_latest(s, stack.ks.orchestrator_state, FsmState, 5.0)
+        assert idle is not None and idle.state == "IDLE"
+        seen: list[str] = []
+        states = subscribe(s, stack.ks.orchestrator_state, FsmState, lambda m: seen.append(m.state))
+        rep = query(s, stack.ks.orchestrator_command, OrchestratorCommand("start"), OrchestratorReply, 10.0)
+        assert rep.accepted
         code = stack.wait_for_exit("orchestrator", 600.0)
         assert code == 0, f"orchestrator exit {code}; see {tmp_path / 'logs' / 'orchestrator.log'}"
         after = query(s, stack.ks.sim_ground_truth, SimRequest(action="ground_truth"), SimGroundTruth, 10.0)
-        # a late joiner reads the orchestrator's last state from the latched publisher ... gone with the process,
-        # so read the records instead
+        states.undeclare()
+        # the thesis's states, in order, each published on its transition
+        firsts = [seen.index(x) for x in ("SETUP", "HOME", "INIT", "GET_APPLE_POSE", "PLAN_AND_EXECUTE", "GRASP",
+                                          "PLACE")]
+        assert firsts == sorted(firsts) and seen[-1] == "DONE"
         atts = read_attempts(records)
         placed = [a for a in atts if a["placed"]]
         in_box = [a for a in after.apples if a.in_box]
@@ -75,14 +85,23 @@ def test_pomona_up_starts_every_service_shows_health_and_stops_all_on_sigint(tmp
                              "--perception", "oracle", "--seed", str(SEED), "--quiet"],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)
+    reader.start()
     s = open_session()
     watcher = LivenessWatcher(s, KeySpace(rid))
     try:
         wanted = [n for n in SERVICE_ORDER if n != "orchestrator"]
-        watcher.wait_for(wanted, 180.0)
+        deadline = time.monotonic() + 180.0
+        while not set(wanted) <= watcher.alive():
+            assert proc.poll() is None, f"pomona up exited {proc.returncode}: {''.join(lines)[-3000:]}"
+            assert time.monotonic() < deadline, f"not up: {set(wanted) - watcher.alive()}; {''.join(lines)[-3000:]}"
+            time.sleep(0.2)
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=30)
-        assert proc.returncode == 0
+        proc.wait(30)
+        reader.join(5)
+        out = "".join(lines)
+        assert proc.returncode == 0, out[-3000:]
         assert "[up] arm UP" in out and "stopped:" in out
         deadline = time.monotonic() + 10
         while watcher.alive() and time.monotonic() < deadline:
@@ -97,7 +116,6 @@ def test_pomona_up_starts_every_service_shows_health_and_stops_all_on_sigint(tmp
             proc.wait()
         watcher.undeclare()
         s.close()
-    _ = FsmState, fetch_latest  # (used by the orchestrator test below)
 
 
 def test_orchestrator_reports_missing_services_and_gives_up(tmp_path):

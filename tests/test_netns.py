@@ -11,6 +11,7 @@ saying why, otherwise. The namespaces are created and removed by the test itself
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import threading
@@ -19,8 +20,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support.netns import TwoHosts, netns_stack, require_netns
-
 from pomona.common.messages import (
     FsmState,
     JointState,
@@ -31,6 +30,7 @@ from pomona.common.messages import (
 )
 from pomona.common.transport import LivenessWatcher, query, subscribe
 from pomona.services.orchestrator.records import read_attempts
+from support.netns import TwoHosts, netns_stack, require_netns
 
 from pomona.launch import StackConfig
 
@@ -51,10 +51,12 @@ def _netns_of(pid: int) -> str:
     return subprocess.run(["ip", "netns", "identify", str(pid)], capture_output=True, text=True).stdout.strip()
 
 
-def _rx_bytes(hosts: TwoHosts) -> int:
-    path = f"/sys/class/net/{hosts.robot_if}/statistics/rx_bytes"
-    return int(subprocess.run(["ip", "netns", "exec", hosts.robot_ns, "cat", path], capture_output=True,
-                              text=True, check=True).stdout)
+def _link_bytes(hosts: TwoHosts) -> tuple[int, int]:
+    """(tx, rx) bytes of the robot's end of the cross-host link."""
+    stats = f"/sys/class/net/{hosts.robot_if}/statistics"
+    out = subprocess.run(["ip", "netns", "exec", hosts.robot_ns, "cat", f"{stats}/tx_bytes", f"{stats}/rx_bytes"],
+                         capture_output=True, text=True, check=True).stdout.split()
+    return int(out[0]), int(out[1])
 
 
 class Harvest:
@@ -159,7 +161,7 @@ def test_full_harvest_across_two_namespaces(hosts: TwoHosts, tmp_path: Path) -> 
     run = Harvest(hosts, tmp_path, f"t{os.getpid()}ns")
     codes: dict[str, int] = {}
     try:
-        rx0 = _rx_bytes(hosts)
+        tx0, rx0 = _link_bytes(hosts)
         before = run.start()
         assert not any(a.in_box for a in before.apples)
         # each service runs where it should
@@ -171,8 +173,9 @@ def test_full_harvest_across_two_namespaces(hosts: TwoHosts, tmp_path: Path) -> 
         after = run.truth()
         atts = _check_records_against_the_twin(tmp_path, after)
         assert any(a["placed"] for a in atts), f"nothing placed: {[(a['outcome'], a['message']) for a in atts]}"
-        # perception's frames and clouds really crossed the veth (the robot end received them)
-        assert _rx_bytes(hosts) - rx0 > 1_000_000
+        # the camera's frames went to perception across the veth, and its clouds and apples came back
+        tx, rx = _link_bytes(hosts)
+        assert tx - tx0 > 1_000_000 and rx - rx0 > 10_000, (tx - tx0, rx - rx0)
     finally:
         codes = run.close()
     assert all(c == 0 for c in codes.values()), f"unclean exits: {codes}"
@@ -203,9 +206,9 @@ def test_link_down_mid_harvest_holds_the_arm_and_carries_on(hosts: TwoHosts, tmp
         assert downs, f"the console never saw perception go down: {health}"
         ups = [t for t, s, up in health if s == "perception" and up and t > downs[0]]
         assert ups and ups[0] >= t_up, f"perception did not come back after the link: {health}"
-        t_done = next((t for t, m in states if m.state == "DONE"), float("inf"))
-        assert all(not (t_down <= t < t_done and s != "perception" and not up) for t, s, up in health), \
-            f"a robot-side service went down before the harvest ended: {health}"
+        # (the orchestrator's own token goes when it exits at the end, with status 0)
+        assert all(not (t >= t_down and s not in ("perception", "orchestrator") and not up) for t, s, up in health), \
+            f"a robot-side service went down: {health}"
 
         # 2. the orchestrator reported it
         waits = [(t, m) for t, m in states if m.state == "WAIT_SERVICES" and "perception" in m.detail]
@@ -226,7 +229,8 @@ def test_link_down_mid_harvest_holds_the_arm_and_carries_on(hosts: TwoHosts, tmp
             assert "INIT" in after_states[: after_states.index("PLAN_AND_EXECUTE")], after_states
 
         # 4. it carried on to the end, and the records match the twin
-        assert states[-1][1].state == "DONE", states[-1][1]
+        summary = json.loads((tmp_path / "summary.json").read_text())
+        assert summary["final_state"] == "DONE", summary
         atts = _check_records_against_the_twin(tmp_path, after)
         aborted = [a for a in atts if a["outcome"] == "aborted" and "perception" in a["message"]]
         assert aborted, f"the interrupted try is not recorded: {[(a['outcome'], a['message']) for a in atts]}"

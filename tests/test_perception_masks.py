@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from pomona.common.messages import PixelClass
-from pomona.services.perception.masks import Segmentation, SegmentationError, build_masks, erode_mask
+from pomona.services.perception.masks import (
+    Segmentation,
+    SegmentationError,
+    as_segmentation,
+    build_masks,
+    erode_mask,
+)
 
 
 def _disc(h, w, cy, cx, r):
@@ -74,3 +80,16 @@ def test_segmentation_validates_its_arrays():
         Segmentation(cm + 9, np.zeros((4, 4), np.int32))
     with pytest.raises(SegmentationError, match="uint8"):
         Segmentation(cm.astype(np.int64), np.zeros((4, 4), np.int32))
+
+
+def test_as_segmentation_takes_the_models_instance_scores():
+    from pomona.services.perception.infer import InstanceMask, SegmentationResult
+
+    seg = _seg()
+    result = SegmentationResult(class_map=seg.class_map, confidence=np.full(seg.class_map.shape, 0.9, np.float32),
+                                instance_map=seg.instance_map,
+                                instances=[InstanceMask(4, seg.instance_map == 4, 0.37)])
+    m = build_masks(as_segmentation(result))
+    conf = {a.instance_id: a.confidence for a in m.apples}
+    assert conf[4] == pytest.approx(0.37)  # the model's score
+    assert conf[9] == pytest.approx(0.9)  # no score: the mean pixel confidence

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -166,7 +167,7 @@ def test_returned_trajectories_do_not_collide_in_ground_truth(world):
         segs = [*res.segments, *box.segments]
         assert [s.label for s in segs] == ["to_pregrasp", "approach", "retreat", "to_box"]
         np.testing.assert_allclose(segs[0].positions_rad[0], Q_START)
-        for a, b in zip(segs[:-1], segs[1:], strict=True):  # segments join up
+        for a, b in itertools.pairwise(segs):  # segments join up
             np.testing.assert_allclose(a.positions_rad[-1], b.positions_rad[0], atol=1e-9)
         for s in segs:
             assert timing.check_limits(s, 0.8) == []

@@ -22,13 +22,13 @@ import pytest
 
 rr = pytest.importorskip("rerun", reason="the viz extra (rerun-sdk) is not installed")
 
-from support import scripted_run as script  # noqa: E402
-
 from pomona.common import frames  # noqa: E402
 from pomona.common.keys import KeySpace  # noqa: E402
 from pomona.common.messages import PixelClass  # noqa: E402
 from pomona.common.robot import CapsuleShape, Gen3Lite  # noqa: E402
 from pomona.common.transport import LivenessWatcher, TransportConfig, open_session  # noqa: E402
+from support import scripted_run as script  # noqa: E402
+
 from pomona.viz import convert  # noqa: E402
 from pomona.viz.rrd import entities  # noqa: E402
 

@@ -65,7 +65,8 @@ class FsmConfig:
     order: str = "nearest"
     max_failures_per_apple: int = 2
     max_step_retries: int = 2  # a non-apple step (scene update, gripper, home) is retried this often
-    max_scene_updates: int = 40
+    max_scene_updates: int = 60
+    n_views: int = 1  # observation poses: view 0 is the start pose; the runner knows their joints
     match_tolerance_m: float = 0.03  # a detection within this of a remembered apple is that apple
     grasp_squeeze_m: float = 0.02  # close to (estimated diameter - squeeze): the twin grasps when below the true one
     base_position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # base_link origin in world
@@ -76,7 +77,7 @@ class FsmConfig:
             raise ValueError(f"perceive policy must be one of {PERCEIVE_POLICIES}, got {self.perceive!r}")
         if self.order not in ORDER_POLICIES:
             raise ValueError(f"order policy must be one of {ORDER_POLICIES}, got {self.order!r}")
-        for name in ("max_failures_per_apple", "max_scene_updates"):
+        for name in ("max_failures_per_apple", "max_scene_updates", "n_views"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.max_step_retries < 0:
@@ -137,6 +138,7 @@ class Machine:
     fresh_scene: bool = False  # no try was selected since the last scene update
     t_fetch_s: float = 0.0  # when GET_APPLE_POSE started fetching
     recover_retreat: bool = False
+    view: int = 0  # the observation pose HOME goes to
 
 
 # --------------------------------------------------------------------------- events
@@ -245,7 +247,10 @@ class CloseGripper(Command):
 
 @dataclass(frozen=True)
 class PlanHome(Command):
+    """Plan to observation pose ``view`` (0: the start pose)."""
+
     cid: int
+    view: int = 0
 
 
 @dataclass(frozen=True)
@@ -402,7 +407,8 @@ def enter(m: Machine, phase: Phase, t_s: float = 0.0) -> Step:
     if phase == Phase.SETUP:
         return _issue(m, Phase.SETUP, "open", OpenGripper)
     if phase == Phase.HOME:
-        return _issue(m, Phase.HOME, "plan", PlanHome)
+        view = m.view
+        return _issue(m, Phase.HOME, "plan", lambda c: PlanHome(c, view))
     if phase == Phase.INIT:
         if m.scene_updates >= m.config.max_scene_updates:
             return _halt(m, Phase.DONE, f"stopped after {m.scene_updates} scene updates (max_scene_updates)"), []
@@ -429,8 +435,11 @@ def _select(m: Machine, t_s: float) -> Step:
                        pause_requested=False), []
     eligible = tuple(a for a in m.queue if not is_skipped(m, a))
     if not eligible:
-        if m.fresh_scene:
-            return replace(_halt(m, Phase.DONE, "no apple left to pick after a fresh scene update"),
+        if m.fresh_scene:  # a fresh look from this view found nothing to pick: the next view, or done
+            if m.view + 1 < m.config.n_views:
+                return enter(replace(m, queue=(), view=m.view + 1, detail=f"view {m.view + 1}"), Phase.HOME, t_s)
+            views = f" from all {m.config.n_views} views" if m.config.n_views > 1 else ""
+            return replace(_halt(m, Phase.DONE, f"no apple left to pick after a fresh scene update{views}"),
                            queue=(), current=None), []
         return enter(replace(m, queue=()), Phase.HOME, t_s)
     ordered = order_apples(eligible, m.config)

@@ -223,8 +223,6 @@ class Runner:
                                                f"{', '.join(exc.missing)}")
                     self._publish_state(force=True)
                     return self.machine
-        if self._home is None:
-            self._home = self._current_joints()
         self._t0 = time.monotonic()
         if self.cfg.autostart:
             self.events.put(fsm.Start(t_s=time.monotonic()))
@@ -258,7 +256,7 @@ class Runner:
         self._last_key = key
         msg = FsmState(stamp_ns=_now_ns(), state=m.phase.value, previous=prev, event=event,
                        apple_id=None if m.current is None else m.current.apple_id,
-                       detail=detail if detail is not None else (m.sub if m.phase not in fsm.TERMINAL else m.detail),
+                       detail=detail if detail is not None else (m.sub if m.phase not in fsm.TERMINAL and m.sub else m.detail),
                        attempts=m.attempts, placed=m.placed)
         self._state_pub.put(msg)
         if self.on_transition is not None:
@@ -319,7 +317,8 @@ class Runner:
                                    message=rep.message, t_s=time.monotonic())
         if isinstance(c, fsm.PlanHome):
             start = self._current_joints()
-            assert self._home is not None
+            if self._home is None:  # the start pose is where the arm is when the first HOME runs
+                self._home = start.copy()
             if float(np.max(np.abs(start - self._home))) < 1e-3:
                 self._plans["home"] = []
                 return fsm.PlanDone(cid=c.cid, ok=True, message="already home", t_s=time.monotonic())

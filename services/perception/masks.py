@@ -33,6 +33,7 @@ class Segmentation:
     instance_map: np.ndarray
     confidence: np.ndarray | None = None
     source: str = "model"
+    instance_scores: dict[int, float] | None = None  # the model's score per apple instance, if it gives one
 
     def __post_init__(self) -> None:
         cm, im = self.class_map, self.instance_map
@@ -56,11 +57,16 @@ def as_segmentation(result: Any, source: str = "model") -> Segmentation:
         if not hasattr(result, name):
             raise SegmentationError(f"a segmentation result needs a {name!r} attribute; {type(result).__name__} has none")
     conf = getattr(result, "confidence", None)
+    scores = None
+    instances = getattr(result, "instances", None)
+    if instances:  # infer.InstanceMask(id, mask, score)
+        scores = {int(inst.id): float(inst.score) for inst in instances if hasattr(inst, "id") and hasattr(inst, "score")}
     return Segmentation(
         class_map=np.asarray(result.class_map, dtype=np.uint8),
         instance_map=np.asarray(result.instance_map).astype(np.int32, copy=False),
         confidence=None if conf is None else np.asarray(conf, dtype=np.float32),
         source=source,
+        instance_scores=scores or None,
     )
 
 
@@ -74,7 +80,7 @@ class AppleMask:
     x0: int
     image_shape: tuple[int, int]
     n_pixels_before_erosion: int
-    confidence: float  # mean pixel confidence of the instance (1.0 without a confidence map)
+    confidence: float  # the model's instance score, else the mean pixel confidence (1.0 without either)
 
     @property
     def mask(self) -> np.ndarray:
@@ -155,7 +161,10 @@ def build_masks(seg: Segmentation, *, apple_erosion_px: int = 2, min_apple_pixel
             if int(eroded.sum()) < min_apple_pixels:
                 dropped.append(int(iid))
                 continue
-            conf = 1.0 if seg.confidence is None else float(seg.confidence[yy, xx].mean())
+            if seg.instance_scores is not None and int(iid) in seg.instance_scores:
+                conf = seg.instance_scores[int(iid)]
+            else:
+                conf = 1.0 if seg.confidence is None else float(seg.confidence[yy, xx].mean())
             apples.append(AppleMask(int(iid), eroded, y0, x0, (h, w), e - s, conf))
     branch = cm == PixelClass.BRANCH
     wire = cm == PixelClass.METAL_WIRE

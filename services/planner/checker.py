@@ -170,18 +170,18 @@ class CollisionChecker:
         return np.concatenate(parts)
 
     def param_samples(self, path: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
-        """Samples of a polyline and their path parameter u (m): the cumulative displacement bound, so
-        that no robot point moves more than |u_i - u_j| between samples i and j."""
+        """Samples on a polyline, evenly spaced in its path parameter u (m): the cumulative
+        displacement bound, so that no robot point moves more than |u_i - u_j| between samples i and j.
+        Both ends are included; no two samples are more than ``step_m`` apart in u."""
         path = np.asarray(path, float)
         d = rm.displacement_bound_m(np.diff(path, axis=0))
-        n = np.maximum(1, np.ceil(d / step_m).astype(int))
-        u0 = np.concatenate([[0.0], np.cumsum(d)])
-        qs, us = [path[:1]], [np.zeros(1)]
-        for i in range(len(path) - 1):
-            t = np.arange(1, n[i] + 1) / n[i]
-            qs.append(path[i] + t[:, None] * (path[i + 1] - path[i]))
-            us.append(u0[i] + t * d[i])
-        return np.concatenate(qs), np.concatenate(us)
+        u_pts = np.concatenate([[0.0], np.cumsum(d)])
+        n = max(1, int(np.ceil(u_pts[-1] / step_m)))
+        u = np.linspace(0.0, u_pts[-1], n + 1)
+        if u_pts[-1] == 0.0:
+            return path[:1].copy(), np.zeros(1)
+        qs = np.stack([np.interp(u, u_pts, path[:, j]) for j in range(path.shape[1])], axis=1)
+        return qs, u
 
     def path_free(self, path: np.ndarray) -> bool:
         """Every point of a piecewise-linear joint path keeps ``validator_margin_m`` from the obstacles.
@@ -221,7 +221,12 @@ def apple_occupancy(scene: PlanningScene, left_out: tuple[int | None, ...]) -> n
     """Centres of the voxels (``apple_resolution_m``) that intersect a non-target apple sphere (exact
     voxel-vs-sphere test) or may intersect its petiole (centre within radius + half a voxel diagonal).
     Duplicates between apples are harmless to the octree."""
-    parts = [single_apple_occupancy(scene, aid) for aid in scene.apples if aid not in left_out]
+    from pomona.services.planner.scene import SHOULDER_CENTRE_BASE_M
+
+    ws = scene.config.workspace_radius_m
+    parts = [single_apple_occupancy(scene, aid) for aid, a in scene.apples.items() if aid not in left_out
+             and np.linalg.norm(a.centre_base_m - SHOULDER_CENTRE_BASE_M) - a.radius_m
+             - np.linalg.norm(a.petiole_p1_base_m - a.centre_base_m) <= ws]  # others are out of the robot's reach
     return np.concatenate(parts) if parts else np.zeros((0, 3))
 
 

@@ -28,7 +28,7 @@ from pomona.services.planner.goals import (
 )
 from pomona.services.planner.ompl_planner import PlanningFailed, plan_joint_path
 from pomona.services.planner.scene import PlanningScene
-from pomona.services.planner.soft_cost import leaf_cost
+from pomona.services.planner.soft_cost import leaf_cost, line_leaf_voxels
 from pomona.services.planner.validator import TrajectoryValidator
 
 
@@ -39,6 +39,7 @@ class PlannerConfig:
     # apples touching the target (surface gap below this) are soft during the approach and the retreat
     # only: the fingers must brush them to reach into a cluster; the free-space moves still avoid them
     cluster_gap_m: float = 0.01
+    leaf_weight_s: float = 0.25  # soft cost: a leaf voxel at a pre-grasp counts like this much motion time
     n_ik_random_seeds: int = 12
     simplify: bool = True  # OMPL simplifySolution + our shortcut (off for the thesis baseline)
     direct_first: bool = True  # try the straight joint-space edge before calling OMPL
@@ -164,6 +165,8 @@ class Planner:
         except PlanningFailed as exc:
             raise PlanFailure(PlanError.TIMEOUT if exc.timeout else PlanError.NO_PATH, str(exc), problem) from exc
         info["ompl"] = info.get("ompl", 0) + 1
+        info["ompl_solve_ms"] = info.get("ompl_solve_ms", 0.0) + res.solve_ms
+        info["ompl_waypoints"] = float(len(res.path))
         info["simplify_rejected"] = info.get("simplify_rejected", 0) + int(res.simplify_rejected)
         return res.path
 
@@ -172,9 +175,10 @@ class Planner:
         s = problem.request.speed_scale
         if problem.config.timing == "trapezoid" or len(path) == 2:
             return timing.time_linear(path, s, label)
-        traj = timing.time_toppra(path, s, label)
-        if traj is not None and checker.path_free(traj.positions_rad):
-            return traj
+        for dense in (path, _subdivide(path, 4)):  # a spline through a denser polyline hugs it closer
+            traj = timing.time_toppra(dense, s, label)
+            if traj is not None and checker.path_free(traj.positions_rad):
+                return traj
         info["toppra_rejected"] = info.get("toppra_rejected", 0) + 1
         return timing.time_linear(path, s, label)
 
@@ -268,7 +272,11 @@ class Planner:
             raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id} is out of reach", problem)
         rng = np.random.default_rng(zlib.crc32(req.request_id.encode()) + 1)
         found: list[np.ndarray] = []
-        for k, axis in enumerate(approach_axes(apple.approach_base, cfg.approach_cone_deg)):
+        axes = approach_axes(apple.approach_base, cfg.approach_cone_deg)
+        # leaves as a cost: within each ring of tilts, the approach line through fewer leaf voxels first
+        ring1 = sorted(axes[1:9], key=lambda a: line_leaf_voxels(self.scene, apple.centre_base_m, a, cfg.backoff_m))
+        ring2 = sorted(axes[9:], key=lambda a: line_leaf_voxels(self.scene, apple.centre_base_m, a, cfg.backoff_m))
+        for k, axis in enumerate([axes[0], *ring1, *ring2]):
             if k == 9 and n_ik == 0:
                 break  # nothing within the first ring of tilts: give up early
             if k > 0:  # tilted axes: start from what converged before, plus a few fresh seeds
@@ -282,8 +290,14 @@ class Planner:
                 continue
             sols = solve_many(self.ik, pre, seeds)
             n_ik += len(sols)
-            cands = []
+            found += sols
+            # nearest pre-grasp first (in time at full speed); check each lazily, plan to the first good one
+            sols.sort(key=lambda q: float(np.max(np.abs(q - q0) / vmax))
+                      + cfg.leaf_weight_s * leaf_cost(self.scene, q[None, :]))
+            n_tried = 0
             for q_pre in sols:
+                if n_tried == 3:
+                    break
                 if chk.in_collision(q_pre):
                     n_coll += 1
                     continue
@@ -298,17 +312,17 @@ class Planner:
                     n_coll += 1
                     info["retreat_collides"] = info.get("retreat_collides", 0) + 1
                     continue
-                cands.append((q_pre, line))
-            found += sols
-            cands.sort(key=lambda c: float(np.max(np.abs(c[0] - q0) / vmax)) + 0.01 * leaf_cost(self.scene, c[1]))
-            for q_pre, line in cands[:3]:
+                n_tried += 1
                 try:
                     path = self._free_path(chk, q0, q_pre, problem, info, deadline)
                 except PlanFailure as exc:
                     last = exc
+                    if exc.error is PlanError.TIMEOUT:
+                        raise
                     continue
                 info["approach_tilt_deg"] = float(np.degrees(np.arccos(np.clip(
                     axis @ apple.approach_base / np.linalg.norm(apple.approach_base), -1, 1))))
+                info["leaf_cost_approach"] = float(leaf_cost(self.scene, line))
                 return [("to_pregrasp", chk, path), ("approach", line_chk, line),
                         ("retreat", held_chk, line[::-1].copy())]
         if last is not None:
@@ -321,3 +335,9 @@ class Planner:
             raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id}: no IK for any pre-grasp "
                               f"within {cfg.approach_cone_deg:g} deg of the approach axis", problem)
         raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id}: no IK along the approach line", problem)
+
+
+def _subdivide(path: np.ndarray, k: int) -> np.ndarray:
+    t = np.arange(k) / k
+    pts = [path[i] + t[:, None] * (path[i + 1] - path[i]) for i in range(len(path) - 1)]
+    return np.concatenate([*pts, path[-1:]])

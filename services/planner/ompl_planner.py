@@ -102,7 +102,7 @@ def plan_joint_path(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.n
     ss.simplifySolution(min(0.05, timeout_s))
     p = ss.getSolutionPath()
     simp = np.array([_to_np(p.getState(k)) for k in range(p.getStateCount())])
-    simp = shortcut(checker, simp)
+    simp = pull_taut(checker, shortcut(checker, simp))
     if checker.path_free(simp):
         return OmplResult(simp, raw, True, False, solve_ms)
     return OmplResult(raw, raw, False, True, solve_ms)
@@ -119,3 +119,25 @@ def shortcut(checker: CollisionChecker, path: np.ndarray) -> np.ndarray:
         out.append(path[j])
         i = j
     return np.array(out)
+
+
+def pull_taut(checker: CollisionChecker, path: np.ndarray, rounds: int = 3,
+              fractions: tuple[float, ...] = (1.0, 0.5, 0.25)) -> np.ndarray:
+    """Pull each interior waypoint towards the midpoint of its neighbours while both edges stay free:
+    a cheap local shortening of the corners that shortcutting leaves."""
+    path = np.array(path, float)
+    for _ in range(rounds):
+        moved = False
+        for i in range(1, len(path) - 1):
+            mid = 0.5 * (path[i - 1] + path[i + 1])
+            for f in fractions:
+                cand = path[i] + f * (mid - path[i])
+                if np.max(np.abs(cand - path[i])) < 1e-3:
+                    break
+                if checker.path_free(np.stack([path[i - 1], cand, path[i + 1]])):
+                    path[i] = cand
+                    moved = True
+                    break
+        if not moved:
+            break
+    return shortcut(checker, path)

@@ -81,6 +81,9 @@ class SceneConfig:
     # the held apple starts its retreat touching its own petiole): >= pad + half a voxel diagonal
     target_clear_margin_m: float = 0.02
     apple_resolution_m: float = 0.005  # voxel size of the non-target apple spheres and petioles
+    # nothing of the robot (held apple included) gets farther than this from the shoulder centre
+    # (base_link (0, 0, 0.24325)): 0.03 joint_2 offset + 0.769 tool_frame bound + fingers, apple, margin
+    workspace_radius_m: float = 0.93
 
     def __post_init__(self) -> None:
         if not 0.001 <= self.resolution_m <= 0.1:
@@ -169,8 +172,13 @@ def voxelize(points_m: np.ndarray, resolution_m: float) -> np.ndarray:
     return (keys + 0.5) * resolution_m
 
 
+SHOULDER_CENTRE_BASE_M = np.array([0.0, 0.0, 0.24325])
+
+
 def _crop(config: SceneConfig, pts_base: np.ndarray) -> np.ndarray:
-    keep = (np.linalg.norm(pts_base, axis=1) <= config.max_range_m) & (pts_base[:, 2] >= -config.crop_below_base_m)
+    keep = ((np.linalg.norm(pts_base, axis=1) <= config.max_range_m)
+            & (pts_base[:, 2] >= -config.crop_below_base_m)
+            & (np.linalg.norm(pts_base - SHOULDER_CENTRE_BASE_M, axis=1) <= config.workspace_radius_m))
     return pts_base[keep]
 
 

@@ -172,16 +172,17 @@ class TrajectoryValidator:
         self.shapes = _validator_shapes(attached_radius_m)
 
     def samples(self, traj: JointTrajectory) -> tuple[np.ndarray, np.ndarray]:
-        """The trajectory's own points, refined by linear interpolation to the resolution bound."""
+        """Points on the trajectory's polyline (what the arm interpolates), evenly spaced along it so
+        that no robot point moves more than ``resolution_m`` between samples; with their times."""
         P, t = traj.positions_rad, traj.times_s
         d = np.abs(np.diff(P, axis=0)) @ _REACH_M_PER_RAD
-        n = np.maximum(1, np.ceil(d / self.resolution_m).astype(int))
-        ts, qs = [t[:1]], [P[:1]]
-        for i in range(len(P) - 1):
-            f = np.arange(1, n[i] + 1) / n[i]
-            ts.append(t[i] + f * (t[i + 1] - t[i]))
-            qs.append(P[i] + f[:, None] * (P[i + 1] - P[i]))
-        return np.concatenate(ts), np.concatenate(qs)
+        u_pts = np.concatenate([[0.0], np.cumsum(d)])
+        if u_pts[-1] == 0.0:
+            return t[:1].copy(), P[:1].copy()
+        keep = np.concatenate([[True], d > 0])  # u must increase for the interpolation
+        u = np.linspace(0.0, u_pts[-1], max(1, int(np.ceil(u_pts[-1] / self.resolution_m))) + 1)
+        qs = np.stack([np.interp(u, u_pts[keep], P[keep, j]) for j in range(P.shape[1])], axis=1)
+        return np.interp(u, u_pts[keep], t[keep]), qs
 
     def hits(self, qs: np.ndarray) -> list[tuple[int, str]]:
         """(sample index, what) for every colliding sample found (one per shape and obstacle kind)."""

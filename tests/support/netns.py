@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import pytest
-
 from pomona.bench._netns import GPU_SERVICES, NetnsUnavailable, TwoHosts, check_available, netns_stack
 
 __all__ = ["GPU_SERVICES", "TwoHosts", "netns_stack", "require_netns"]

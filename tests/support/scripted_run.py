@@ -9,7 +9,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-
 from pomona.common import frames
 from pomona.common import robot_description as rd
 from pomona.common.keys import KeySpace
@@ -24,7 +23,6 @@ from pomona.common.messages import (
     LabeledPointCloud,
     LabelImage,
     PixelClass,
-    Pose,
     RgbdFrame,
 )
 from pomona.common.transport import TypedPublisher

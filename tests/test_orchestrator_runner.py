@@ -1,0 +1,115 @@
+"""The orchestrator's zenoh shell over real sessions: missing replies become failed events, bounded
+retries end in FAILED, commands drive the machine, states are latched, heartbeats flow."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from kortex_fake import FakeBase, pb
+from pomona.common import robot_description as rd
+from pomona.common.keys import KeySpace
+from pomona.common.messages import FsmState, Heartbeat, OrchestratorCommand, OrchestratorReply
+from pomona.common.transport import fetch_latest, open_session, query, subscribe
+from pomona.services.arm.drivers import kortex
+from pomona.services.arm.service import ArmService
+from pomona.services.orchestrator import fsm
+from pomona.services.orchestrator.runner import Runner, RunnerConfig, Timeouts
+
+_n = itertools.count()
+FAST = Timeouts(gripper_s=2.0, plan_s=1.0, scene_s=1.0, apple_pose_s=1.0, stop_s=1.0, truth_s=1.0)
+
+
+@pytest.fixture(scope="module")
+def sessions():
+    a, b = open_session(), open_session()
+    yield a, b
+    a.close()
+    b.close()
+
+
+def _runner(session, ks, **kw) -> Runner:
+    cfg = RunnerConfig(fsm=fsm.FsmConfig(max_step_retries=1), timeouts=FAST, wait_services_s=10.0, **kw)
+    r = Runner(session, ks, cfg)
+    r.start()
+    return r
+
+
+def test_with_only_the_arm_up_setup_and_home_run_then_a_silent_perception_fails_the_machine(sessions):
+    server, client = sessions
+    ks = KeySpace(f"t{os.getpid()}run{next(_n)}")
+    home = np.array(rd.NAMED_POSES["home"])
+    base = FakeBase(angles_deg=kortex.rad_to_kortex_deg(home))
+    arm = ArmService(server, ks, kortex.KortexDriver(base, pb, sleep=lambda s: None))
+    arm.start()
+    states: list[str] = []
+    sub = subscribe(client, ks.orchestrator_state, FsmState, lambda m: states.append(m.state))
+    runner = _runner(client, ks, required=("arm",))
+    try:
+        m = runner.run()
+    finally:
+        runner.close()
+        sub.undeclare()
+        arm.close()
+    assert m.phase == fsm.Phase.FAILED and "INIT/update failed 2 times" in m.detail
+    assert "no reply within" in m.detail or "timeout" in m.detail
+    assert ("SendGripperCommand" in base.names())  # SETUP opened the gripper through the real arm service
+    assert [s for s in dict.fromkeys(states)] == ["IDLE", "SETUP", "HOME", "INIT", "FAILED"]
+
+
+def test_commands_start_pause_stop_and_latched_state(sessions):
+    server, client = sessions
+    ks = KeySpace(f"t{os.getpid()}run{next(_n)}")
+    runner = _runner(server, ks, required=(), autostart=False)
+    done: list[fsm.Machine] = []
+    th = threading.Thread(target=lambda: done.append(runner.run()))
+    th.start()
+    try:
+        time.sleep(0.5)
+        latest = fetch_latest(client, ks.orchestrator_state, FsmState, 3.0)
+        assert latest is not None and latest.state == "IDLE"
+        rep = query(client, ks.orchestrator_command, OrchestratorCommand("stop"), OrchestratorReply, 3.0)
+        assert rep.accepted and rep.state == "IDLE"
+        th.join(10.0)
+        assert done and done[0].phase == fsm.Phase.STOPPED
+        latest = fetch_latest(client, ks.orchestrator_state, FsmState, 3.0)
+        assert latest is not None and latest.state == "STOPPED"
+    finally:
+        runner.close()
+
+
+def test_heartbeats_are_published_while_a_motion_is_in_flight(sessions):
+    server, client = sessions
+    ks = KeySpace(f"t{os.getpid()}run{next(_n)}")
+    runner = _runner(server, ks, required=())
+    beats: list[Heartbeat] = []
+    sub = subscribe(client, ks.arm_heartbeat, Heartbeat, beats.append)
+    try:
+        with runner._hb_lock:
+            runner._hb_rid = "r-1.0"
+        time.sleep(0.6)
+        with runner._hb_lock:
+            runner._hb_rid = None
+        n = len(beats)
+        time.sleep(0.4)
+        assert n >= 3 and all(b.request_id == "r-1.0" for b in beats)
+        assert len(beats) <= n + 1  # none once the motion is over
+    finally:
+        sub.undeclare()
+        runner.close()
+
+
+def test_orchestrator_process_exits_cleanly_on_sigterm_while_waiting(tmp_path):
+    rid = f"t{os.getpid()}sig"
+    proc = subprocess.Popen([sys.executable, "-m", "pomona.cli", "orchestrator", "--robot-id", rid],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(3.0)
+    proc.terminate()
+    out, _ = proc.communicate(timeout=30)
+    assert "waiting for services" in out and proc.returncode in (0, 1), out
