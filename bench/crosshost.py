@@ -87,6 +87,7 @@ def _role_updates(argv: list[str]) -> int:
     watcher.wait_for(["perception", "camera"], 180.0)
     wall_ms: list[float] = []
     own_ms: list[float] = []
+    capture_ms: list[float] = []
     try:
         query(session, ks.perception_update_scene, SceneUpdateRequest("warmup"), SceneUpdateSummary, 60.0)
         for i in range(args.count):
@@ -95,10 +96,13 @@ def _role_updates(argv: list[str]) -> int:
             wall_ms.append(1e3 * (time.perf_counter() - t0))
             if rep.timings_ms and "total" in rep.timings_ms:
                 own_ms.append(float(rep.timings_ms["total"]))
+            if rep.timings_ms and "capture" in rep.timings_ms:
+                capture_ms.append(float(rep.timings_ms["capture"]))
     finally:
         watcher.undeclare()
         session.close()
-    Path(args.out).write_text(json.dumps({"update_ms": wall_ms, "perception_total_ms": own_ms}))
+    Path(args.out).write_text(json.dumps({"update_ms": wall_ms, "perception_total_ms": own_ms,
+                                           "capture_ms": capture_ms}))
     return 0
 
 
@@ -186,6 +190,7 @@ def run(args: argparse.Namespace) -> dict:
         "frame_latency_ms": {w: _stats(v) for w, v in frames.items()},
         "scene_update_ms": {w: _stats(v["update_ms"]) for w, v in updates.items()},
         "perception_own_total_ms": {w: _stats(v["perception_total_ms"]) for w, v in updates.items()},
+        "perception_capture_ms": {w: _stats(v["capture_ms"]) for w, v in updates.items()},
     }
     (out / "crosshost.json").write_text(json.dumps(result, indent=1))
     return result
@@ -201,7 +206,8 @@ def markdown(res: dict) -> str:
     for name, key in (("frame latency, camera stamp -> subscriber (ms)", "frame_latency_ms"),
                       (f"scene update, query from robot ns ({res['perception_mode']} perception) (ms)",
                        "scene_update_ms"),
-                      ("  of which inside perception (ms)", "perception_own_total_ms")):
+                      ("  of which inside perception (ms)", "perception_own_total_ms"),
+                      ("  of which fetching the fresh frame from the camera (ms)", "perception_capture_ms")):
         b = res[key]
         s, c = b["same_host"], b["cross_host"]
         if s["median"] is None or c["median"] is None:

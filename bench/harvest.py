@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import statistics
 import time
 from dataclasses import dataclass
@@ -321,7 +322,8 @@ def run_scene(scene: str, *, seed: int | None, scene_file: str | None, mode: str
 
 
 def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, order: str, time_factor: float,
-                     timeout_s: float, robot_id: str, echo: bool = False, progress=None) -> list[SceneRun]:
+                     timeout_s: float, robot_id: str, echo: bool = False, progress=None,
+                     extra_orch: tuple[str, ...] = ()) -> list[SceneRun]:
     """Generated scenes share one station, so one stack serves them all: the twin is reset to each
     seed (``ks.sim_reset``) and a fresh orchestrator process harvests it. Saves the start-up of
     five processes per scene; every scene still starts from the twin's fresh state."""
@@ -360,7 +362,7 @@ def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, ord
                 continue
             cmd = [sys.executable, "-m", "pomona.cli", "orchestrator", "--robot-id", robot_id, "--records", str(records),
                    "--summary", str(summary_file), "--perceive", policy, "--order", order, "--judge", "--quiet",
-                   "--wait-services-s", "60", *orch_station]
+                   "--wait-services-s", "60", *orch_station, *extra_orch]
             with (out / f"{scene}.orchestrator.log").open("w") as fh:
                 proc = subprocess.Popen(cmd, env=stack.env(), stdout=fh, stderr=subprocess.STDOUT)
                 try:
@@ -389,6 +391,10 @@ def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, ord
     return runs
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pomona bench harvest", description=__doc__.splitlines()[0])
     src = p.add_mutually_exclusive_group(required=True)
@@ -398,6 +404,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", choices=("batch", "every_pick"), default="batch")
     p.add_argument("--order", choices=("nearest", "listed", "reachability"), default="nearest")
     p.add_argument("--time-factor", type=float, default=0.0, help="sim arm: 0 = as fast as possible")
+    p.add_argument("--views", type=int, default=None,
+                   help="observation poses per scene (orchestrator --views; 1 = the thesis's single start pose)")
     p.add_argument("--timeout-per-scene-s", type=float, default=900.0)
     p.add_argument("--out", required=True)
     p.add_argument("--echo", action="store_true", help="show the orchestrator's live lines")
@@ -424,6 +432,8 @@ def main(argv: list[str] | None = None) -> int:
             if not os.path.isfile(f):
                 raise SystemExit(f"scene file {f!r} does not exist")
         scenes = [(Path(f).stem, None, os.path.abspath(f)) for f in args.scenes]
+    extra_orch: tuple[str, ...] = () if args.views is None else ("--views", str(args.views))
+    signal.signal(signal.SIGTERM, _interrupt)  # stop the stacks cleanly (their finally blocks run)
     results: dict[str, dict[str, Any]] = {}
     per_mode: dict[str, list[dict]] = {}
     t_start = time.monotonic()
@@ -441,13 +451,13 @@ def main(argv: list[str] | None = None) -> int:
             runs = run_seeds_shared([s for _, s, _ in scenes if s is not None], mode=mode, out=out / mode,
                                     policy=args.policy, order=args.order, time_factor=args.time_factor,
                                     timeout_s=args.timeout_per_scene_s, robot_id=f"bench{os.getpid()}{mode}",
-                                    echo=args.echo, progress=progress)
+                                    echo=args.echo, progress=progress, extra_orch=extra_orch)
         else:
             for k, (name, seed, file) in enumerate(scenes):
                 runs.append(run_scene(name, seed=seed, scene_file=file, mode=mode, out=out / mode, policy=args.policy,
                                       order=args.order, time_factor=args.time_factor,
                                       timeout_s=args.timeout_per_scene_s, robot_id=f"bench{os.getpid()}{mode[0]}{k}",
-                                      echo=args.echo))
+                                      echo=args.echo, extra_orch=extra_orch))
                 progress(runs)
         bar.close()
         results[mode] = metrics(runs)
@@ -457,6 +467,7 @@ def main(argv: list[str] | None = None) -> int:
                                        "wall_s": r.wall_s, "error": r.error} for r in runs]
         per_mode[mode] = results[mode]["per_attempt"]
     doc: dict[str, Any] = {"config": {"scenes": [s[0] for s in scenes], "policy": args.policy, "order": args.order,
+                                      "views": args.views,
                                       "time_factor": args.time_factor, "bench_wall_s": time.monotonic() - t_start},
                            "thesis": THESIS, "targets": TARGETS}
     # top-level keys of the first mode (the issue's flat schema), every mode under "by_perception"

@@ -28,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="model: the shipped weights (default); oracle: the twin's labels (no model error)")
     p.add_argument("--real-time", action="store_true", help="move the simulated arm in real time")
     p.add_argument("--perceive", choices=("batch", "every_pick"), default="batch")
+    p.add_argument("--views", type=int, default=None, help="observation poses (1 = the start pose only)")
     p.add_argument("--out", default=None, help="run folder (default runs/demo-<time>)")
     p.add_argument("--timeout-s", type=float, default=1200.0)
     return p
@@ -38,7 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     records, summary_file = out / "attempts.jsonl", out / "summary.json"
-    orch = ("--records", str(records), "--summary", str(summary_file), "--perceive", args.perceive)
+    orch: tuple[str, ...] = ("--records", str(records), "--summary", str(summary_file), "--perceive", args.perceive)
+    if args.views is not None:
+        orch = (*orch, "--views", str(args.views))
     cfg = StackConfig(robot_id=f"demo{int(time.time()) % 100000}", seed=args.seed, scene_file=args.scene,
                       perception=args.perception, time_factor=1.0 if args.real_time else 0.0,
                       orchestrator_args=orch, log_dir=str(out), echo=("orchestrator",), show_health=False)

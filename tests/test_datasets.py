@@ -8,7 +8,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from pomona.common.messages import PixelClass
 from pomona.services.perception.datasets import (
     CocoDataset,

@@ -37,7 +37,7 @@ def test_whole_stack_harvests_a_seeded_scene_into_the_box(tmp_path):
     records, summary = tmp_path / "attempts.jsonl", tmp_path / "summary.json"
     cfg = StackConfig(robot_id=f"t{os.getpid()}e2e", seed=SEED, perception="oracle", time_factor=0.0,
                       orchestrator_args=("--records", str(records), "--summary", str(summary), "--no-autostart",
-                                         "--quiet", "--max-scene-updates", "4"),
+                                         "--quiet", "--max-scene-updates", "4", "--views", "1"),
                       log_dir=str(tmp_path / "logs"), echo=(), show_health=False)
     stack = Stack(cfg)
     stack.start()

@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 import torch
-
 from pomona.common.messages import PixelClass
 from pomona.services.perception.datasets import write_index, write_sample
 from pomona.services.perception.evaluate import main as evaluate_main

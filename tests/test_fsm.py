@@ -57,6 +57,8 @@ class World:
     grasp_fail: dict[int, int] = field(default_factory=dict)
     exec_fail: dict[int, int] = field(default_factory=dict)
     scene_fail: int = 0
+    visible: dict[int, set[int]] | None = None  # view -> apple ids seen from it (None: all, from every view)
+    view: int = 0
     clock: float = 0.0
     picked: list[int] = field(default_factory=list)
     log: list[fsm.Command] = field(default_factory=list)
@@ -85,7 +87,10 @@ class World:
                 return GripperDone(cid=c.cid, ok=True, object_detected=False, duration_s=0.6, t_s=t)
             self._holding = self._target
             return GripperDone(cid=c.cid, ok=True, object_detected=True, duration_s=0.6, t_s=t)
-        if isinstance(c, PlanHome | PlanBox):
+        if isinstance(c, PlanHome):
+            self.view = c.view
+            return PlanDone(cid=c.cid, ok=True, plan_time_s=0.01, t_s=t)
+        if isinstance(c, PlanBox):
             return PlanDone(cid=c.cid, ok=True, plan_time_s=0.01, t_s=t)
         if isinstance(c, PlanApple):
             self._target = c.apple
@@ -107,7 +112,8 @@ class World:
             if self.scene_fail > 0:
                 self.scene_fail -= 1
                 return SceneUpdated(cid=c.cid, ok=False, message="timeout", t_s=t)
-            self._queue = list(self.apples)
+            seen = None if self.visible is None else self.visible.get(self.view, set())
+            self._queue = [a for a in self.apples if seen is None or a.apple_id in seen]
             return SceneUpdated(cid=c.cid, ok=True, n_apples=len(self._queue), update_ms=80.0, t_s=t)
         if isinstance(c, GetApplePose):
             if not self._queue:
@@ -455,13 +461,14 @@ def test_enter_refuses_phases_without_a_first_step():
 @given(n=st.integers(0, 4), fails=st.lists(st.tuples(st.sampled_from(["plan", "grasp", "exec"]),
                                                     st.integers(0, 3), st.integers(1, 5)), max_size=6),
        perceive=st.sampled_from(fsm.PERCEIVE_POLICIES), order=st.sampled_from(fsm.ORDER_POLICIES),
-       n_fail=st.integers(1, 3))
-def test_random_worlds_terminate_with_consistent_records(n, fails, perceive, order, n_fail):
+       n_fail=st.integers(1, 3), n_views=st.integers(1, 3))
+def test_random_worlds_terminate_with_consistent_records(n, fails, perceive, order, n_fail, n_views):
     apples = [apple(i, x=0.1 * i, dist=0.3 + 0.07 * ((i * 5) % 4)) for i in range(n)]
     w = World(apples)
     for kind, aid, k in fails:
         getattr(w, f"{kind}_fail")[aid] = k
-    m, _ = run(w, FsmConfig(perceive=perceive, order=order, max_failures_per_apple=n_fail, max_scene_updates=60))
+    m, _ = run(w, FsmConfig(perceive=perceive, order=order, max_failures_per_apple=n_fail, max_scene_updates=80,
+                            n_views=n_views))
     assert m.phase == Phase.DONE
     recs = records(w)
     assert len(recs) == m.attempts and [r.attempt_id for r in recs] == list(range(1, m.attempts + 1))
@@ -482,3 +489,34 @@ def test_cids_are_unique_and_increasing():
     cids = [c.cid for c in w.log if hasattr(c, "cid")]
     assert cids == sorted(cids) and len(set(cids)) == len(cids)
     assert list(itertools.islice(cids, 1)) == [1]
+
+
+# --------------------------------------------------------------------------- observation views
+
+
+def test_views_are_visited_in_turn_until_a_fresh_look_from_the_last_finds_nothing():
+    w = World([apple(1), apple(2, x=0.2), apple(3, x=0.4)], visible={0: {1}, 1: set(), 2: {2, 3}})
+    m, _ = run(w, FsmConfig(n_views=3))
+    assert m.phase == Phase.DONE and m.placed == 3 and "from all 3 views" in m.detail
+    homes = [c.view for c in w.log if isinstance(c, PlanHome)]
+    # view 0: pick 1, look again (nothing), view 1 (nothing), view 2: pick 2 and 3, look again (nothing)
+    assert homes == [0, 0, 1, 2, 2]
+    assert sum(isinstance(c, UpdateScene) for c in w.log) == 5
+
+
+def test_a_single_view_finishes_after_its_first_empty_look():
+    w = World([apple(1)], visible={0: set(), 1: {1}})
+    m, _ = run(w, FsmConfig(n_views=1))
+    assert m.phase == Phase.DONE and m.placed == 0
+
+
+def test_skipped_apples_stay_skipped_from_other_views():
+    w = World([apple(1)], plan_fail={1: 99}, visible={0: {1}, 1: {1}})
+    m, _ = run(w, FsmConfig(n_views=2, max_failures_per_apple=2))
+    assert [r.outcome for r in records(w)] == ["plan_failed", "skipped"]
+    assert m.phase == Phase.DONE and [c.view for c in w.log if isinstance(c, PlanHome)] == [0, 0, 1]
+
+
+def test_bad_view_count():
+    with pytest.raises(ValueError, match="n_views"):
+        FsmConfig(n_views=0)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-
 from pomona.common.messages import PixelClass
 from pomona.services.perception.infer import (
     GroupingParams,
@@ -131,7 +130,7 @@ def test_grouping_separates_two_touching_discs():
         off[0][sel] = ((cy - gy) / OFFSET_SCALE_PX)[sel]
         off[1][sel] = ((cx - gx) / OFFSET_SCALE_PX)[sel]
     conf = torch.full((h, w), 0.9)
-    inst_map, instances = group_instances(class_map, conf, torch.from_numpy(heat), torch.from_numpy(off), GroupingParams())
+    _, instances = group_instances(class_map, conf, torch.from_numpy(heat), torch.from_numpy(off), GroupingParams())
     assert len(instances) == 2
     for k in range(2):
         best = max(np.logical_and(i.mask, gt == k).sum() / np.logical_or(i.mask, gt == k).sum() for i in instances)
@@ -159,3 +158,17 @@ def test_onnx_matches_torch(weights, tmp_path):
         np.testing.assert_allclose(got[k].numpy(), ref[k].numpy(), atol=2e-3, rtol=1e-3)
     a, b = Segmenter(weights).infer(rgb), ort.infer(rgb)
     assert (a.class_map == b.class_map).mean() > 0.999
+
+
+def test_apples_without_a_centre_peak_become_their_own_instances():
+    h, w = 96, 160
+    yy, xx = np.mgrid[0:h, 0:w]
+    a = (yy - 48) ** 2 + (xx - 30) ** 2 <= 15 ** 2
+    b = (yy - 48) ** 2 + (xx - 130) ** 2 <= 15 ** 2  # 100 px away: beyond max_vote_dist_px
+    cls = torch.from_numpy(np.where(a | b, int(PixelClass.APPLE), 0).astype(np.uint8))
+    heat = torch.full((1, h // 4, w // 4), -9.0)
+    heat[0, 48 // 4, 30 // 4] = 5.0  # only apple a has a centre
+    _, instances = group_instances(cls, torch.full((h, w), 0.9), heat, torch.zeros(2, h // 4, w // 4), GroupingParams())
+    assert len(instances) == 2
+    masks = sorted((i.mask for i in instances), key=lambda m: np.nonzero(m)[1].mean())
+    assert np.array_equal(masks[0], a) and np.array_equal(masks[1], b)

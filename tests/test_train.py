@@ -7,7 +7,6 @@ import json
 
 import numpy as np
 import pytest
-
 from pomona.common.messages import PixelClass
 from pomona.services.perception.augment import (
     NO_AUGMENT,

@@ -218,7 +218,8 @@ def _chromium() -> str | None:
 def test_served_viewer_answers_and_headless_chromium_takes_a_png(tmp_path: Path) -> None:
     """What is checked: the web viewer is served over HTTP while data flows, headless Chromium
     (software WebGL, SwiftShader) loads the wasm viewer, which reports itself as "Rerun Viewer",
-    and a PNG of it is written. What the scene looks like is not asserted: look at
+    and a PNG of it is written; where the browser has WebGL, the PNG must be more than the
+    loading screen (many colours). What the scene looks like is not asserted: look at
     docs/viz_screenshot.png (written when POMONA_VIZ_SCREENSHOT=1)."""
     pytest.importorskip("websockets", reason="the DevTools screenshot needs the websockets package")
     from support.cdp import screenshot
@@ -248,5 +249,11 @@ def test_served_viewer_answers_and_headless_chromium_takes_a_png(tmp_path: Path)
     assert f"http://127.0.0.1:{web}/?url=" in out
     assert info["title"] == "Rerun Viewer", info
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    if info["webgl"]:  # the viewer started and drew: its loading screen has a handful of colours
+        import cv2
+
+        img = cv2.imread(str(png))
+        colours = len(np.unique(img.reshape(-1, 3), axis=0))
+        assert colours > 200, f"only {colours} colours: still the loading screen? {info}"
     if os.environ.get("POMONA_VIZ_SCREENSHOT") == "1":
         (REPO / "docs" / "viz_screenshot.png").write_bytes(png.read_bytes())

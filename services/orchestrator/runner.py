@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import zenoh
+from pomona.common import robot_description as rd
 from pomona.common.codec import MessageError
 from pomona.common.keys import KeySpace
 from pomona.common.messages import (
@@ -93,6 +94,7 @@ class RunnerConfig:
     scene_id: str = ""
     judge: bool = False  # sim only: ask the twin's ground truth (judge data, never used to decide)
     home_rad: tuple[float, ...] | None = None  # None: the joints the arm is at when the run starts
+    view_offsets_rad: tuple[tuple[float, ...], ...] = ((0.0,) * 6,)  # observation poses = home + offset
     speed_scale: float = 0.8
     planner: str = "RRTConnect"
     plan_timeout_s: float = 2.0  # the planner's own budget per request
@@ -129,6 +131,10 @@ class Runner:
                  on_attempt: Callable[[HarvestAttempt], None] | None = None) -> None:
         self.session, self.ks = session, ks
         self.cfg = cfg or RunnerConfig()
+        if len(self.cfg.view_offsets_rad) != self.cfg.fsm.n_views:
+            raise ValueError(f"{len(self.cfg.view_offsets_rad)} view offsets for n_views = {self.cfg.fsm.n_views}")
+        if any(len(v) != 6 for v in self.cfg.view_offsets_rad):
+            raise ValueError("every view offset needs 6 joint values")
         self.machine = fsm.Machine(config=self.cfg.fsm)
         self.on_transition = on_transition
         self.on_attempt = on_attempt
@@ -319,10 +325,11 @@ class Runner:
             start = self._current_joints()
             if self._home is None:  # the start pose is where the arm is when the first HOME runs
                 self._home = start.copy()
-            if float(np.max(np.abs(start - self._home))) < 1e-3:
+            goal = self.view_joints(c.view)
+            if float(np.max(np.abs(start - goal))) < 1e-3:
                 self._plans["home"] = []
-                return fsm.PlanDone(cid=c.cid, ok=True, message="already home", t_s=time.monotonic())
-            return self._plan(c, "home", PlanRequest(self._rid(c), start, target_kind="joints", joints_rad=self._home,
+                return fsm.PlanDone(cid=c.cid, ok=True, message="already there", t_s=time.monotonic())
+            return self._plan(c, "home", PlanRequest(self._rid(c), start, target_kind="joints", joints_rad=goal,
                                                      planner=self.cfg.planner, timeout_s=self.cfg.plan_timeout_s,
                                                      speed_scale=self.cfg.speed_scale))
         if isinstance(c, fsm.PlanApple):
@@ -385,6 +392,12 @@ class Runner:
                 self._planner_scene.wait(left, newer_than=n)
             except TransportError:
                 return False
+
+    def view_joints(self, view: int) -> np.ndarray:
+        """Joints of observation pose ``view``: the start pose plus its offset, within the joint limits."""
+        assert self._home is not None
+        q = self._home + np.asarray(self.cfg.view_offsets_rad[view], float)
+        return np.clip(q, rd.lower_limits_rad() + 0.05, rd.upper_limits_rad() - 0.05)
 
     def _plan(self, c: fsm.Command, name: str, req: PlanRequest) -> fsm.Event:
         t0 = time.perf_counter()

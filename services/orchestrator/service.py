@@ -38,6 +38,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--judge", action="store_true",
                    help="sim only: add the twin's ground truth to the records (judge data, never used to decide)")
     p.add_argument("--home-joints", default=None, help="6 comma-separated rad; default: where the arm is at start")
+    p.add_argument("--views", type=int, default=len(DEFAULT_VIEW_OFFSETS_RAD),
+                   help=f"observation poses to look from, 1 = the start pose only (the thesis); at most "
+                   f"{len(DEFAULT_VIEW_OFFSETS_RAD)} built in")
+    p.add_argument("--view-offsets", default=None,
+                   help="explicit observation poses as joint offsets from the start pose: 'a,b,c,d,e,f;...' (rad)")
     p.add_argument("--speed-scale", type=float, default=0.8)
     p.add_argument("--planner", default="RRTConnect")
     p.add_argument("--plan-timeout-s", type=float, default=2.0)
@@ -52,6 +57,29 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# Observation poses as joint offsets from the start pose (rad), in the order they are visited.
+# Chosen greedily by how many reachable apples they show that earlier views do not, on held-out
+# twin seeds 1090-1097 (never used by the harvest benchmark); see docs/ARM.md.
+# Reachable apples seen (>= 200 px) over those 8 scenes: start pose 18 of 68, +view 2: 32, +view 3: 35,
+# +view 4: 38 (a fifth view added 1).
+DEFAULT_VIEW_OFFSETS_RAD: tuple[tuple[float, ...], ...] = (
+    (0.0, 0.0, 0.0, 0.0, 0.0, 0.0),  # the thesis's start pose
+    (0.0, 0.0, 0.0, 0.4, 0.0, 0.0),  # wrist roll (joint_4 +0.4)
+    (-0.6, 0.0, 0.0, 0.0, 0.0, 0.0),  # base pan (joint_1 -0.6)
+    (0.0, 0.0, 0.0, 0.0, -0.4, 0.0),  # wrist pitch (joint_5 -0.4)
+)
+
+
+def parse_view_offsets(text: str) -> tuple[tuple[float, ...], ...]:
+    views = []
+    for part in text.split(";"):
+        vals = tuple(float(x) for x in part.split(",") if x.strip())
+        if len(vals) != 6:
+            raise SystemExit(f"--view-offsets: each view needs 6 values, got {part!r}")
+        views.append(vals)
+    return tuple(views)
+
+
 def config_from_args(args: argparse.Namespace) -> RunnerConfig:
     home = None if args.home_joints is None else tuple(float(x) for x in args.home_joints.split(","))
     if home is not None and len(home) != 6:
@@ -59,11 +87,17 @@ def config_from_args(args: argparse.Namespace) -> RunnerConfig:
     base = tuple(float(x) for x in args.base_xyz.split(","))
     if len(base) != 3:
         raise SystemExit(f"--base-xyz needs 3 values, got {len(base)}")
-    fcfg = fsm.FsmConfig(perceive=args.perceive, order=args.order, max_failures_per_apple=args.max_failures,
+    if args.view_offsets:
+        views = parse_view_offsets(args.view_offsets)
+    else:
+        if not 1 <= args.views <= len(DEFAULT_VIEW_OFFSETS_RAD):
+            raise SystemExit(f"--views must be in 1..{len(DEFAULT_VIEW_OFFSETS_RAD)}, got {args.views}")
+        views = DEFAULT_VIEW_OFFSETS_RAD[:args.views]
+    fcfg = fsm.FsmConfig(n_views=len(views), perceive=args.perceive, order=args.order, max_failures_per_apple=args.max_failures,
                          max_step_retries=args.max_step_retries, max_scene_updates=args.max_scene_updates,
                          base_position_m=(base[0], base[1], base[2]))
     return RunnerConfig(fsm=fcfg, timeouts=Timeouts(scene_s=args.scene_timeout_s), records_path=args.records,
-                        judge=args.judge, home_rad=home, speed_scale=args.speed_scale, planner=args.planner,
+                        judge=args.judge, home_rad=home, view_offsets_rad=views, speed_scale=args.speed_scale, planner=args.planner,
                         plan_timeout_s=args.plan_timeout_s, wait_services_s=args.wait_services_s,
                         required=tuple(s for s in args.require.split(",") if s), autostart=not args.no_autostart)
 

@@ -10,7 +10,9 @@ Post-processing (pure functions below, shared by the torch and ONNX backends):
    ``max_instances``); every APPLE pixel votes for the centre ``pixel + offset`` and joins the
    nearest peak, so two touching apples with two centres separate. Instances smaller than
    ``min_instance_px`` are dropped from ``instance_map`` (their pixels stay APPLE). If the
-   heatmap has no peak at all, connected components of the apple mask are the instances.
+   heatmap has no peak at all, connected components of the apple mask are the instances; apple
+   pixels whose vote lands farther than ``max_vote_dist_px`` from every peak (a missed centre)
+   form instances of their own, one per connected component.
    An instance's score is its centre score times its mean pixel confidence.
 """
 
@@ -68,6 +70,7 @@ class GroupingParams:
     nms_kernel: int = 7  # cells at 1/4 resolution
     max_instances: int = 64
     min_instance_px: int = 30
+    max_vote_dist_px: float = 64.0  # a vote farther than this from every centre joins no centre
 
 
 class InferenceError(ValueError):
@@ -180,18 +183,27 @@ def group_instances(
     centre_y = (centres[:, 0].float() + 0.5) * stride_y
     centre_x = (centres[:, 1].float() + 0.5) * stride_x
     d2 = (vote_y[:, None] - centre_y[None]) ** 2 + (vote_x[:, None] - centre_x[None]) ** 2
-    owner = d2.argmin(dim=1)
-    counts = torch.bincount(owner, minlength=centres.shape[0])
-    conf_sum = torch.bincount(owner, weights=confidence[ys, xs].double(), minlength=centres.shape[0])
+    d2_min, owner = d2.min(dim=1)
+    far = d2_min > params.max_vote_dist_px ** 2
+    counts = torch.bincount(owner[~far], minlength=centres.shape[0])
+    conf_sum = torch.bincount(owner[~far], weights=confidence[ys, xs][~far].double(), minlength=centres.shape[0])
     keep = counts >= params.min_instance_px
     new_id = torch.full((centres.shape[0],), -1, dtype=torch.long)
     new_id[keep] = torch.arange(int(keep.sum()))
-    ids = new_id[owner]
+    ids = torch.where(far, torch.full_like(owner, -1), new_id[owner])
     instance_map[ys.numpy(), xs.numpy()] = ids.numpy().astype(np.int32)
     instances = []
     for k in torch.nonzero(keep)[:, 0].tolist():
         score = float(cscores[k]) * float(conf_sum[k] / counts[k])
         instances.append(InstanceMask(int(new_id[k]), instance_map == int(new_id[k]), score))
+    if bool(far.any()):
+        leftover = np.zeros((h_full, w_full), bool)
+        leftover[ys[far].numpy(), xs[far].numpy()] = True
+        _, extra = _components_as_instances(leftover, confidence.numpy(), params)
+        base = len(instances)
+        for inst in extra:
+            instance_map[inst.mask] = base + inst.id
+            instances.append(InstanceMask(base + inst.id, inst.mask, inst.score))
     return instance_map, instances
 
 

@@ -27,7 +27,7 @@ from pomona.services.planner.goals import (
     solve_many,
 )
 from pomona.services.planner.ompl_planner import PlanningFailed, plan_joint_path
-from pomona.services.planner.scene import PlanningScene
+from pomona.services.planner.scene import SHOULDER_CENTRE_BASE_M, PlanningScene
 from pomona.services.planner.soft_cost import leaf_cost, line_leaf_voxels
 from pomona.services.planner.validator import TrajectoryValidator
 
@@ -36,9 +36,11 @@ from pomona.services.planner.validator import TrajectoryValidator
 class PlannerConfig:
     backoff_m: float = 0.10  # pre-grasp distance from the grasp along -approach
     approach_cone_deg: float = 30.0  # if the given approach axis fails, try axes tilted up to this
-    # apples touching the target (surface gap below this) are soft during the approach and the retreat
-    # only: the fingers must brush them to reach into a cluster; the free-space moves still avoid them
-    cluster_gap_m: float = 0.01
+    # apples this close to the target (surface gap) are soft while that apple is harvested (to pre-grasp,
+    # approach, retreat, and to the box holding it): the open fingers (an 18.5 cm envelope) cannot reach
+    # into a cluster without brushing them; every other apple stays a hard sphere. The twin counts apple
+    # contacts as soft too.
+    cluster_gap_m: float = 0.05
     leaf_weight_s: float = 0.25  # soft cost: a leaf voxel at a pre-grasp counts like this much motion time
     n_ik_random_seeds: int = 12
     simplify: bool = True  # OMPL simplifySolution + our shortcut (off for the thesis baseline)
@@ -132,11 +134,9 @@ class Planner:
             g = IkTarget(a.centre_base_m, a.approach_base)
             if out_of_reach(g, margin_m=0.1):
                 continue
-            self.checker(aid)
             self.checker(aid, cluster_soft=True)
             self.checker(aid, round(a.radius_m, 4), cluster_soft=True)
             if self.config.validate:
-                self.validator(aid)
                 self.validator(aid, 0.0, self.cluster_mates(aid))
                 self.validator(aid, round(a.radius_m, 4), self.cluster_mates(aid))
         return (time.perf_counter() - t0) * 1e3
@@ -198,7 +198,7 @@ class Planner:
             held = float((req.options or {}).get("held_apple_radius_m", 0.0))
             if held == 0.0 and target is not None:
                 held = round(self.scene.apples[target].radius_m, 4)
-        chk = self.checker(target, held)
+        chk = self.checker(target, held, cluster_soft=target is not None)
         if chk.in_collision(q0):
             pairs = chk.colliding_pairs(q0) if chk.within_limits(q0) else [("joint", "limit")]
             raise PlanFailure(PlanError.START_IN_COLLISION, f"start collides: {pairs[:4]}", problem)
@@ -221,6 +221,11 @@ class Planner:
                 tgt = IkTarget(T[:3, 3], T[:3, 2])
                 label = "to_pose"
             sols = solve_many(self.ik, tgt, seeds)
+            if not sols and req.target_kind == "box":  # drop tilted up to 30 deg from straight down
+                for axis in approach_axes(tgt.approach_base, 30.0)[1:]:
+                    sols = solve_many(self.ik, IkTarget(tgt.position_base_m, axis), seeds)
+                    if sols:
+                        break
             if not sols:
                 raise PlanFailure(PlanError.NO_IK, f"no IK for tool_frame at {np.round(tgt.position_base_m, 3)}",
                                   problem)
@@ -263,7 +268,7 @@ class Planner:
                      info: dict[str, float], deadline: float) -> list[tuple[str, CollisionChecker, np.ndarray]]:
         cfg, req = problem.config, problem.request
         apple = self.scene.apples[req.apple_id]
-        line_chk = self.checker(apple.apple_id, cluster_soft=True)
+        line_chk = chk  # the apples near the target are soft for this whole harvest (see cluster_gap_m)
         held_chk = self.checker(apple.apple_id, round(apple.radius_m, 4), cluster_soft=True)
         vmax = rd.velocity_limits_rad_s()
         n_ik = n_coll = 0
@@ -273,11 +278,16 @@ class Planner:
         rng = np.random.default_rng(zlib.crc32(req.request_id.encode()) + 1)
         found: list[np.ndarray] = []
         axes = approach_axes(apple.approach_base, cfg.approach_cone_deg)
+        # two more candidates after the given axis: from the start pose's tool towards the apple, and
+        # radially out from the shoulder
+        tool0 = self.ik.solver.robot.fk(q0)[:3, 3]
+        extra = [apple.centre_base_m - tool0, apple.centre_base_m - SHOULDER_CENTRE_BASE_M]
+        extra = [e / np.linalg.norm(e) for e in extra if np.linalg.norm(e) > 1e-6]
         # leaves as a cost: within each ring of tilts, the approach line through fewer leaf voxels first
         ring1 = sorted(axes[1:9], key=lambda a: line_leaf_voxels(self.scene, apple.centre_base_m, a, cfg.backoff_m))
         ring2 = sorted(axes[9:], key=lambda a: line_leaf_voxels(self.scene, apple.centre_base_m, a, cfg.backoff_m))
-        for k, axis in enumerate([axes[0], *ring1, *ring2]):
-            if k == 9 and n_ik == 0:
+        for k, axis in enumerate([axes[0], *extra, *ring1, *ring2]):
+            if k == 9 + len(extra) and n_ik == 0:
                 break  # nothing within the first ring of tilts: give up early
             if k > 0:  # tilted axes: start from what converged before, plus a few fresh seeds
                 seeds = [*found[-4:], q0, *default_seeds(q0, rng, 3)[1:]]

@@ -7,7 +7,9 @@
   an apple, [to_box] for the box, [to_pose] / [to_goal] for a pose or joints; errors no_ik,
   start_in_collision, goal_in_collision, timeout, no_path, invalid_request, validation_failed;
   an undecodable request gets an ErrorReply (bad_request);
-* publishes every returned segment on ``ks.planner_trajectory``;
+* publishes every returned segment on ``ks.planner_trajectory``; the scene summary is latched (a late
+  joiner can fetch the last one);
+* plans run on one worker thread (requests queue, up to 8; more are answered ``busy``);
 * declares ``ks.health("planner")``; SIGTERM/SIGINT undeclares everything and closes the session.
 """
 
@@ -31,7 +33,15 @@ from pomona.common.messages import (
     PlanReply,
     PlanRequest,
 )
-from pomona.common.transport import TransportConfig, TypedPublisher, open_session, serve, subscribe
+from pomona.common.transport import (
+    LatchedPublisher,
+    TransportConfig,
+    TypedPublisher,
+    declare_token,
+    open_session,
+    serve,
+    subscribe,
+)
 from pomona.services.planner.core import PlanFailure, Planner, PlannerConfig, build_problem
 from pomona.services.planner.scene import SceneConfig, SceneError, base_pose, build_scene, cell_boxes
 
@@ -49,12 +59,13 @@ class PlannerService:
         self._stop = threading.Event()
         self.planner = Planner(build_scene(scene_config, [], None), planner_config)
         self._plan_lock = threading.Lock()
-        self._scene_pub = TypedPublisher(session, ks.planner_scene, PlanningSceneSummary)
+        self._scene_pub = LatchedPublisher(session, ks.planner_scene, PlanningSceneSummary)  # late joiners too
         self._traj_pub = TypedPublisher(session, ks.planner_trajectory, JointTrajectory)
         self._subs = [subscribe(session, ks.perception_clouds, LabeledPointCloud, self._on_cloud),
                       subscribe(session, ks.perception_apples, AppleList, self._on_apples)]
-        self._queryable = serve(session, ks.planner_plan, PlanRequest, self.handle)
-        self._token = session.liveliness().declare_token(ks.health("planner"))
+        # plans take up to seconds: the handler runs on a worker thread, never on zenoh's
+        self._queryable = serve(session, ks.planner_plan, PlanRequest, self.handle, threaded=True, max_pending=8)
+        self._token = declare_token(session, ks.health("planner"))
         self._worker = threading.Thread(target=self._rebuild_loop, name="planner-scene", daemon=True)
         self._worker.start()
 

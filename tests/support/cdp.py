@@ -21,10 +21,10 @@ CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-back
 
 
 class Cdp:
-    def __init__(self, ws_url: str) -> None:
-        from websockets.sync.client import connect
+    """Calls over one open DevTools websocket (``websockets.sync`` connection)."""
 
-        self._ws = connect(ws_url, max_size=64 * 2**20, open_timeout=10)
+    def __init__(self, ws: object) -> None:
+        self._ws = ws
         self._id = 0
 
     def call(self, method: str, timeout_s: float = 30.0, **params: object) -> dict:
@@ -41,9 +41,6 @@ class Cdp:
     def evaluate(self, expression: str) -> object:
         res = self.call("Runtime.evaluate", expression=expression, returnByValue=True)
         return res.get("result", {}).get("value")
-
-    def close(self) -> None:
-        self._ws.close()
 
 
 def screenshot(browser: str, url: str, png: Path, profile: Path, port: int, *, wait_s: float = 20.0,
@@ -64,8 +61,10 @@ def screenshot(browser: str, url: str, png: Path, profile: Path, port: int, *, w
                 time.sleep(0.3)
         if not pages:
             raise RuntimeError("chromium's DevTools endpoint did not come up")
-        cdp = Cdp(pages[0]["webSocketDebuggerUrl"])
-        try:
+        from websockets.sync.client import connect
+
+        with connect(pages[0]["webSocketDebuggerUrl"], max_size=64 * 2**20, open_timeout=10) as ws:
+            cdp = Cdp(ws)
             time.sleep(wait_s)
             info = {
                 "title": cdp.evaluate("document.title"),
@@ -75,8 +74,6 @@ def screenshot(browser: str, url: str, png: Path, profile: Path, port: int, *, w
             shot = cdp.call("Page.captureScreenshot", format="png")
             png.write_bytes(base64.b64decode(shot["data"]))
             return info
-        finally:
-            cdp.close()
     finally:
         proc.terminate()
         try:
