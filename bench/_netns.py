@@ -58,6 +58,21 @@ def check_available() -> None:
     subprocess.run(["ip", "netns", "del", probe], capture_output=True)
 
 
+def remove_stale() -> list[str]:
+    """Delete ``pomona-gpu-<pid>`` / ``pomona-robot-<pid>`` namespaces whose process is gone (a run
+    that was killed before it could clean up); returns their names."""
+    import re
+
+    out = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    stale = []
+    for line in out.splitlines():
+        m = re.match(r"^(pomona-(?:gpu|robot)-(\d+))\b", line.strip())
+        if m and not Path(f"/proc/{m.group(2)}").exists():
+            subprocess.run(["ip", "netns", "del", m.group(1)], capture_output=True)
+            stale.append(m.group(1))
+    return stale
+
+
 def _ip(*args: str) -> None:
     res = subprocess.run(["ip", *args], capture_output=True, text=True)
     if res.returncode != 0:
@@ -88,6 +103,7 @@ class TwoHosts:
     # ------------------------------------------------------------------ lifecycle
     def create(self) -> TwoHosts:
         check_available()
+        remove_stale()
         if self.workdir is None:
             self.workdir = Path(tempfile.mkdtemp(prefix=f"pomona-netns-{self.tag}-"))
         try:

@@ -20,7 +20,8 @@ Definitions (thesis section 6.2.2, table 6.6):
   = 60 / (motion + scene update / apples detected per scene update) (all apples of one update
   are picked; the thesis's 5.3252 implies 5.3 apples per inference);
 - success: placed / attempts (the thesis's 79.2 %) and placed / reachable apples;
-- hard collision rate: attempts with at least one hard contact / attempts;
+- hard collision rate: attempts with at least one hard contact / attempts (also over the attempts
+  in which the arm moved: a failed plan moves nothing and cannot collide);
 - repeatability: the std of the estimated centre of the same true apple over its attempts.
 """
 
@@ -100,6 +101,7 @@ def _mean(values: list[float]) -> float | None:
 def metrics(runs: list[SceneRun]) -> dict[str, Any]:
     """The figures of one perception mode over scenes (pure; see the module doc for definitions)."""
     att = [a for r in runs for a in r.attempts]
+    moving = [a for a in att if float(a.get("robot_time_s", 0.0)) > 0.0]  # tries in which the arm moved
     placed = [a for a in att if a.get("placed")]
     motion = [float(a["motion_time_s"]) for a in placed]
     updates = [u for r in runs for u in r.summary.get("stats", {}).get("scene_updates", [])]
@@ -150,6 +152,9 @@ def metrics(runs: list[SceneRun]) -> dict[str, Any]:
         "success_rate_attempts": n_placed / len(att) if att else None,
         "success_rate_reachable": n_placed / reachable if reachable else None,
         "hard_collision_rate": sum(1 for a in att if int(a.get("hard_contacts", 0)) > 0) / len(att) if att else None,
+        "hard_collision_rate_moving": (sum(1 for a in moving if int(a.get("hard_contacts", 0)) > 0) / len(moving)
+                                       if moving else None),
+        "attempts_moving": len(moving),
         "soft_contacts": sum(int(a.get("soft_contacts", 0)) for a in att),
         "soft_contacts_per_attempt": _mean([float(a.get("soft_contacts", 0)) for a in att]),
         "motion_time_s": {"mean": m_motion, "q1": _q(motion, 0.25), "q3": _q(motion, 0.75),
@@ -198,6 +203,8 @@ def markdown_table(results: dict[str, dict[str, Any]]) -> str:
         lambda r: _fmt(r["apples_per_min"]["upper"]))
     row("hard collision rate [% of attempts]", f"{100 * T['hard_collision_rate']:.2f}", "≤ 1",
         lambda r: _fmt(r["hard_collision_rate"], "{:.1f}", 100))
+    row("hard collision rate [% of attempts that moved the arm]", "—", "",
+        lambda r: _fmt(r.get("hard_collision_rate_moving"), "{:.1f}", 100))
     row("success rate [% of attempts]", f"{100 * T['success_rate_attempts']:.2f}", "",
         lambda r: _fmt(r["success_rate_attempts"], "{:.1f}", 100))
     row("success rate [% of reachable apples]", "—", "≥ 95", lambda r: _fmt(r["success_rate_reachable"], "{:.1f}", 100))
@@ -318,7 +325,51 @@ def run_scene(scene: str, *, seed: int | None, scene_file: str | None, mode: str
     summary = json.loads(summary_file.read_text()) if summary_file.exists() else {}
     if not error and summary.get("final_state") not in ("DONE", None):
         error = f"orchestrator ended in {summary.get('final_state')}: {summary.get('detail')}"
-    return SceneRun(scene, n_apples, reachable, summary, attempts, time.monotonic() - t0, error)
+    run = SceneRun(scene, n_apples, reachable, summary, attempts, time.monotonic() - t0, error)
+    _write_meta(out, run)
+    return run
+
+
+def _write_meta(out: Path, run: SceneRun) -> None:
+    meta = {"scene": run.scene, "apples": run.n_apples, "reachable": run.reachable, "wall_s": run.wall_s,
+            "error": run.error}
+    (out / f"{run.scene}.meta.json").write_text(json.dumps(meta))
+
+
+def load_runs(mode_dir: Path) -> list[SceneRun]:
+    """The finished scenes of an interrupted or earlier run, from its files (``--aggregate``).
+
+    Scenes without a ``.meta.json`` (runs before it was written) get their apple and reachable
+    counts from the twin's scene (generated seeds only)."""
+    from pomona.services.orchestrator.records import read_attempts
+
+    runs = []
+    for summary_file in sorted(mode_dir.glob("*.summary.json")):
+        scene = summary_file.name[: -len(".summary.json")]
+        summary = json.loads(summary_file.read_text())
+        records = mode_dir / f"{scene}.jsonl"
+        attempts = read_attempts(records) if records.exists() else []
+        meta_file = mode_dir / f"{scene}.meta.json"
+        if meta_file.exists():
+            meta = json.loads(meta_file.read_text())
+        else:
+            if not scene.startswith("seed"):
+                raise SystemExit(f"{meta_file} is missing and {scene!r} is not a generated seed")
+            meta = {"apples": -1, "reachable": -1, "wall_s": float(summary.get("stats", {}).get("wall_s", 0.0)),
+                    "error": ""}
+            from pomona.sim.generate import generate_scene
+            from pomona.sim.server import Twin
+
+            twin = Twin(generate_scene(int(scene[4:])))
+            meta["apples"] = len(twin.world.reachable)
+            meta["reachable"] = sum(bool(v) for v in twin.world.reachable.values())
+            twin.close()
+        error = meta.get("error", "")
+        if not error and summary.get("final_state") != "DONE":
+            error = f"orchestrator ended in {summary.get('final_state')}: {summary.get('detail')}"
+        runs.append(SceneRun(scene, int(meta["apples"]), int(meta["reachable"]), summary, attempts,
+                             float(meta.get("wall_s", 0.0)), error))
+    return runs
 
 
 def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, order: str, time_factor: float,
@@ -368,9 +419,11 @@ def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, ord
                 try:
                     proc.wait(timeout_s)
                 except subprocess.TimeoutExpired:
-                    proc.terminate()
-                    proc.wait(20)
                     error = f"timeout after {timeout_s:.0f} s"
+                finally:  # also on an interrupt: never leave an orchestrator behind
+                    if proc.poll() is None:
+                        proc.terminate()
+                        proc.wait(20)
             gone = stack.exited()
             if gone:
                 error = error or f"services exited: {gone}"
@@ -382,6 +435,7 @@ def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, ord
                 error = f"orchestrator ended in {summary.get('final_state')}: {summary.get('detail')}"
             runs.append(SceneRun(scene, len(gt.apples), sum(1 for a in gt.apples if a.reachable), summary, attempts,
                                  time.monotonic() - t0, error))
+            _write_meta(out, runs[-1])
             if progress is not None:
                 progress(runs)
             if gone:
@@ -389,6 +443,47 @@ def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, ord
     finally:
         stack.stop()
     return runs
+
+
+def write_outputs(out: Path, results: dict[str, dict[str, Any]], config: dict[str, Any]) -> None:
+    modes = list(results)
+    doc: dict[str, Any] = {"config": config, "thesis": THESIS, "targets": TARGETS}
+    first = results[modes[0]]
+    doc.update({k: first[k] for k in ("attempts", "placed", "reachable", "success_rate_attempts",
+                                      "success_rate_reachable", "hard_collision_rate", "soft_contacts",
+                                      "motion_time_s", "cycle_time_s", "scene_update_ms", "apples_per_min",
+                                      "position_error_mm", "per_attempt")})
+    doc["perception"] = modes[0]
+    doc["by_perception"] = results
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(doc, indent=1, default=float))
+    (out / "table.md").write_text(markdown_table(results))
+    plots(results, {m: results[m]["per_attempt"] for m in modes}, out)
+    print(markdown_table(results))
+    print(f"wrote {out / 'results.json'}, {out / 'table.md'}, cycle_time_hist.png, stage_breakdown.png")
+
+
+def _with_details(runs: list[SceneRun]) -> dict[str, Any]:
+    res = metrics(runs)
+    res["per_attempt"] = [dict(a, scene=r.scene) for r in runs for a in r.attempts]
+    res["per_scene"] = [{"scene": r.scene, "apples": r.n_apples, "reachable": r.reachable, "attempts": len(r.attempts),
+                         "placed": sum(1 for a in r.attempts if a.get("placed")), "wall_s": r.wall_s,
+                         "error": r.error} for r in runs]
+    return res
+
+
+def aggregate(src: Path, out: Path) -> int:
+    results = {}
+    for mode in ("model", "oracle"):
+        if (src / mode).is_dir():
+            runs = load_runs(src / mode)
+            if runs:
+                results[mode] = _with_details(runs)
+    if not results:
+        raise SystemExit(f"no finished scenes under {src}/model or {src}/oracle")
+    write_outputs(out, results, {"aggregated_from": str(src), "scenes": {m: [s["scene"] for s in r["per_scene"]]
+                                                                        for m, r in results.items()}})
+    return 0
 
 
 def _interrupt(signum: int, frame: object) -> None:
@@ -400,6 +495,8 @@ def build_parser() -> argparse.ArgumentParser:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--seeds", help="generated scenes: 1-30 or 4,8,15")
     src.add_argument("--scenes", nargs="+", help="scene files in the documented format")
+    src.add_argument("--aggregate", metavar="DIR",
+                     help="recompute results.json, table.md and the plots from the files of an earlier run in DIR")
     p.add_argument("--perception", default="model,oracle", help="model, oracle, or both comma-separated")
     p.add_argument("--policy", choices=("batch", "every_pick"), default="batch")
     p.add_argument("--order", choices=("nearest", "listed", "reachability"), default="nearest")
@@ -418,6 +515,8 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     args = build_parser().parse_args(argv)
+    if args.aggregate:
+        return aggregate(Path(args.aggregate), Path(args.out))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     modes = [m.strip() for m in args.perception.split(",") if m.strip()]
@@ -435,7 +534,6 @@ def main(argv: list[str] | None = None) -> int:
     extra_orch: tuple[str, ...] = () if args.views is None else ("--views", str(args.views))
     signal.signal(signal.SIGTERM, _interrupt)  # stop the stacks cleanly (their finally blocks run)
     results: dict[str, dict[str, Any]] = {}
-    per_mode: dict[str, list[dict]] = {}
     t_start = time.monotonic()
     for mode in modes:
         runs: list[SceneRun] = []
@@ -460,27 +558,8 @@ def main(argv: list[str] | None = None) -> int:
                                       echo=args.echo, extra_orch=extra_orch))
                 progress(runs)
         bar.close()
-        results[mode] = metrics(runs)
-        results[mode]["per_attempt"] = [dict(a, scene=r.scene) for r in runs for a in r.attempts]
-        results[mode]["per_scene"] = [{"scene": r.scene, "apples": r.n_apples, "reachable": r.reachable,
-                                       "attempts": len(r.attempts), "placed": sum(1 for a in r.attempts if a.get("placed")),
-                                       "wall_s": r.wall_s, "error": r.error} for r in runs]
-        per_mode[mode] = results[mode]["per_attempt"]
-    doc: dict[str, Any] = {"config": {"scenes": [s[0] for s in scenes], "policy": args.policy, "order": args.order,
-                                      "views": args.views,
-                                      "time_factor": args.time_factor, "bench_wall_s": time.monotonic() - t_start},
-                           "thesis": THESIS, "targets": TARGETS}
-    # top-level keys of the first mode (the issue's flat schema), every mode under "by_perception"
-    first = results[modes[0]]
-    doc.update({k: first[k] for k in ("attempts", "placed", "reachable", "success_rate_attempts",
-                                      "success_rate_reachable", "hard_collision_rate", "soft_contacts",
-                                      "motion_time_s", "cycle_time_s", "scene_update_ms", "apples_per_min",
-                                      "position_error_mm", "per_attempt")})
-    doc["perception"] = modes[0]
-    doc["by_perception"] = results
-    (out / "results.json").write_text(json.dumps(doc, indent=1, default=float))
-    (out / "table.md").write_text(markdown_table(results))
-    plots(results, per_mode, out)
-    print(markdown_table(results))
-    print(f"wrote {out / 'results.json'}, {out / 'table.md'}, cycle_time_hist.png, stage_breakdown.png")
+        results[mode] = _with_details(runs)
+    write_outputs(out, results, {"scenes": [s[0] for s in scenes], "policy": args.policy, "order": args.order,
+                                 "views": args.views, "time_factor": args.time_factor,
+                                 "bench_wall_s": time.monotonic() - t_start})
     return 0

@@ -232,8 +232,10 @@ def test_link_down_mid_harvest_holds_the_arm_and_carries_on(hosts: TwoHosts, tmp
         summary = json.loads((tmp_path / "summary.json").read_text())
         assert summary["final_state"] == "DONE", summary
         atts = _check_records_against_the_twin(tmp_path, after)
-        aborted = [a for a in atts if a["outcome"] == "aborted" and "perception" in a["message"]]
-        assert aborted, f"the interrupted try is not recorded: {[(a['outcome'], a['message']) for a in atts]}"
+        before_wait = [m for t, m in states if t < t_wait]
+        if before_wait and before_wait[-1].apple_id is not None:  # a try was in flight: it is recorded
+            aborted = [a for a in atts if a["outcome"] == "aborted" and "perception" in a["message"]]
+            assert aborted, f"the interrupted try is not recorded: {[(a['outcome'], a['message']) for a in atts]}"
     finally:
         codes = run.close()
     assert all(c == 0 for c in codes.values()), f"unclean exits: {codes}"

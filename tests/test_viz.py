@@ -220,7 +220,7 @@ def test_served_viewer_answers_and_headless_chromium_takes_a_png(tmp_path: Path)
     (software WebGL, SwiftShader) loads the wasm viewer, which reports itself as "Rerun Viewer",
     and a PNG of it is written; where the browser has WebGL, the PNG must be more than the
     loading screen (many colours). What the scene looks like is not asserted: look at
-    docs/viz_screenshot.png (written when POMONA_VIZ_SCREENSHOT=1)."""
+    docs/viz_screenshot_scripted.png (written when POMONA_VIZ_SCREENSHOT=1)."""
     pytest.importorskip("websockets", reason="the DevTools screenshot needs the websockets package")
     from support.cdp import screenshot
 
@@ -256,4 +256,4 @@ def test_served_viewer_answers_and_headless_chromium_takes_a_png(tmp_path: Path)
         colours = len(np.unique(img.reshape(-1, 3), axis=0))
         assert colours > 200, f"only {colours} colours: still the loading screen? {info}"
     if os.environ.get("POMONA_VIZ_SCREENSHOT") == "1":
-        (REPO / "docs" / "viz_screenshot.png").write_bytes(png.read_bytes())
+        (REPO / "docs" / "viz_screenshot_scripted.png").write_bytes(png.read_bytes())

@@ -14,6 +14,7 @@ import argparse
 import logging
 import queue
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 from urllib.parse import quote
 
@@ -138,7 +139,7 @@ class Bridge:
             cloud = self._fresh(f"cloud/{name}", latest)
             if cloud is not None:
                 self._emit(f"cloud {name}", cloud.stamp_ns,
-                           lambda c=cloud, n=name: convert.cloud_items(c, n, self._T_world_camera))
+                           partial(convert.cloud_items, cloud, name, self._T_world_camera))
         apples = self._fresh("apples", self.apples)
         if apples is not None:
             self._emit("apples", apples.stamp_ns, lambda: convert.apples_items(apples))
@@ -153,11 +154,11 @@ class Bridge:
                 break
             if kind == "trajectory":
                 stamp = self._last_stamp()
-                self._emit("trajectory", stamp, lambda m=msg: convert.trajectory_items(m, self.model, self.T_world_base))
+                self._emit("trajectory", stamp, partial(convert.trajectory_items, msg, self.model, self.T_world_base))
             elif kind == "fsm":
-                self._emit("fsm", msg.stamp_ns, lambda m=msg: convert.fsm_items(m))
+                self._emit("fsm", msg.stamp_ns, partial(convert.fsm_items, msg))
             else:
-                self._emit("attempt", msg.stamp_ns or self._last_stamp(), lambda m=msg: convert.attempt_items(m))
+                self._emit("attempt", msg.stamp_ns or self._last_stamp(), partial(convert.attempt_items, msg))
 
     def _last_stamp(self) -> int:
         """JointTrajectory has no stamp: use the newest joint-state or frame stamp we saw."""

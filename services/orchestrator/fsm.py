@@ -19,6 +19,10 @@ fails. Each try ends in one :class:`RecordAttempt` command. A failed apple stays
 it has failed ``max_failures_per_apple`` times; that last try is recorded with outcome
 ``skipped`` and the apple is never tried again. Apple ids are not stable across scene updates
 (a model numbers instances per frame), so failures and skips are remembered by position.
+
+Views: with ``n_views > 1`` the machine moves on to the next observation pose (HOME with
+``PlanHome.view``) when a fresh scene update from the current one leaves nothing to pick, and is
+DONE when that happens at the last view.
 """
 
 from __future__ import annotations

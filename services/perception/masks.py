@@ -97,21 +97,40 @@ class AppleMask:
 
 @dataclass(frozen=True)
 class SceneMasks:
+    """The thesis's masks: one per apple (eroded), and branch, wire, background and leaves.
+
+    The class masks are computed from ``class_map`` when asked for (the pipeline reads the
+    class map directly and never needs them as images).
+    """
+
     apples: list[AppleMask]
-    branch: np.ndarray
-    metal_wire: np.ndarray
-    background: np.ndarray
-    leaves: np.ndarray
+    class_map: np.ndarray
     dropped_instances: list[int] = field(default_factory=list)  # eroded away or too small
+
+    @property
+    def branch(self) -> np.ndarray:
+        return self.class_map == PixelClass.BRANCH
+
+    @property
+    def metal_wire(self) -> np.ndarray:
+        return self.class_map == PixelClass.METAL_WIRE
+
+    @property
+    def background(self) -> np.ndarray:
+        return self.class_map == PixelClass.BACKGROUND
+
+    @property
+    def leaves(self) -> np.ndarray:
+        """Every pixel with none of the other labels (apple pixels without an instance are not leaves)."""
+        return self.class_map == PixelClass.LEAVES
 
     def class_mask(self, cls: PixelClass) -> np.ndarray:
         if cls is PixelClass.APPLE:
-            out = np.zeros_like(self.branch)
+            out = np.zeros(self.class_map.shape, dtype=bool)
             for a in self.apples:
-                out |= a.mask
+                out[a.y0:a.y0 + a.crop.shape[0], a.x0:a.x0 + a.crop.shape[1]] |= a.crop
             return out
-        return {PixelClass.BRANCH: self.branch, PixelClass.METAL_WIRE: self.metal_wire,
-                PixelClass.BACKGROUND: self.background, PixelClass.LEAVES: self.leaves}[cls]
+        return self.class_map == cls
 
 
 def erode_mask(mask: np.ndarray, pixels: int) -> np.ndarray:
@@ -166,8 +185,4 @@ def build_masks(seg: Segmentation, *, apple_erosion_px: int = 2, min_apple_pixel
             else:
                 conf = 1.0 if seg.confidence is None else float(seg.confidence[yy, xx].mean())
             apples.append(AppleMask(int(iid), eroded, y0, x0, (h, w), e - s, conf))
-    branch = cm == PixelClass.BRANCH
-    wire = cm == PixelClass.METAL_WIRE
-    background = cm == PixelClass.BACKGROUND
-    leaves = ~(apple_px | branch | wire | background)
-    return SceneMasks(apples, branch, wire, background, leaves, dropped)
+    return SceneMasks(apples, cm, dropped)

@@ -24,6 +24,7 @@ from pomona.services.planner.goals import (
     default_seeds,
     out_of_reach,
     pregrasp_target,
+    solve_horizontal_closing,
     solve_many,
 )
 from pomona.services.planner.ompl_planner import PlanningFailed, plan_joint_path
@@ -41,6 +42,7 @@ class PlannerConfig:
     # into a cluster without brushing them; every other apple stays a hard sphere. The twin counts apple
     # contacts as soft too.
     cluster_gap_m: float = 0.05
+    free_roll_penalty_s: float = 1.0  # prefer fingers closing level (clear of the twig above the apple)
     leaf_weight_s: float = 0.25  # soft cost: a leaf voxel at a pre-grasp counts like this much motion time
     n_ik_random_seeds: int = 12
     simplify: bool = True  # OMPL simplifySolution + our shortcut (off for the thesis baseline)
@@ -298,12 +300,16 @@ class Planner:
             pre = pregrasp_target(grasp, cfg.backoff_m)
             if out_of_reach(grasp) or out_of_reach(pre):
                 continue
-            sols = solve_many(self.ik, pre, seeds)
+            level = solve_horizontal_closing(self.ik, pre, seeds)  # fingers closing level first
+            free_roll = [q for q in solve_many(self.ik, pre, seeds)
+                         if all(np.max(np.abs(q - o)) > 0.05 for o in level)]
+            sols = level + free_roll
             n_ik += len(sols)
             found += sols
-            # nearest pre-grasp first (in time at full speed); check each lazily, plan to the first good one
+            # nearest pre-grasp first (in time at full speed; a free roll counts extra), lazily checked
             sols.sort(key=lambda q: float(np.max(np.abs(q - q0) / vmax))
-                      + cfg.leaf_weight_s * leaf_cost(self.scene, q[None, :]))
+                      + cfg.leaf_weight_s * leaf_cost(self.scene, q[None, :])
+                      + (0.0 if any(q is l_ for l_ in level) else cfg.free_roll_penalty_s))
             n_tried = 0
             for q_pre in sols:
                 if n_tried == 3:

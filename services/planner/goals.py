@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pomona.common import frames
 from pomona.common import ik as ik_lib
 from pomona.common import robot as robot_lib
 from pomona.common import robot_description as rd
@@ -66,6 +67,25 @@ def solve_many(solver: IkSolver, target: IkTarget, seeds: list[np.ndarray], dedu
     rs = solver.solver.solve_all(solver.problem(target, max_seeds=len(seeds)), seeds, rng=None,
                                  max_solutions=max_solutions, min_separation_rad=dedupe_rad)
     return [r.q for r in rs]
+
+
+def solve_horizontal_closing(solver: IkSolver, target: IkTarget, seeds: list[np.ndarray],
+                             max_solutions: int = 4) -> list[np.ndarray]:
+    """IK with the fingers closing horizontally (tool x level, both signs): the gripper's narrow side
+    then faces the twig the apple hangs from. Empty for a vertical approach."""
+    z = target.approach_base / np.linalg.norm(target.approach_base)
+    h = np.cross([0.0, 0.0, 1.0], z)
+    if np.linalg.norm(h) < 1e-3:
+        return []
+    out: list[np.ndarray] = []
+    for x_hint in (h, -h):
+        T = frames.make_transform(frames.frame_from_z_axis(z, x_hint), target.position_base_m)
+        prob = ik_lib.IkProblem(T, mode="pose", position_tol_m=solver.tol_m, rotation_tol_rad=solver.tol_rad,
+                                max_iterations=solver.max_iter, max_seeds=len(seeds))
+        for r in solver.solver.solve_all(prob, seeds, rng=None, max_solutions=max_solutions // 2,
+                                         min_separation_rad=0.05):
+            out.append(r.q)
+    return out
 
 
 def approach_axes(axis: np.ndarray, cone_deg: float, steps: int = 2) -> list[np.ndarray]:

@@ -33,9 +33,8 @@ APPLE_IDS = (3, 7)
 
 def camera_frame(seq: int, stamp_ns: int) -> RgbdFrame:
     yy, xx = np.mgrid[0:H, 0:W]
-    color = np.zeros((H, W, 3), np.uint8)
-    color[..., 1] = 120 + (xx % 40)
-    color[(xx - 60) ** 2 + (yy - 60) ** 2 < 15**2] = (210, 30, 40)
+    color = np.repeat((90 + yy * 100 // H).astype(np.uint8)[..., None], 3, axis=2)  # grey: the overlay shows
+    color[(xx - 60) ** 2 + (yy - 60) ** 2 < 15**2] = (40, 40, 40)
     depth = np.full((H, W), 800, np.uint16)
     k = CameraIntrinsics(W, H, 140.0, 140.0, W / 2, H / 2)
     T = frames.look_at([0.0, 0.1, 0.9], [0.0, 0.6, 1.2])
