@@ -19,7 +19,8 @@ Definitions (thesis section 6.2.2, table 6.6):
 - apples per minute: lower = 60 / (motion + scene update) (one scene update per apple); upper
   = 60 / (motion + scene update / apples detected per scene update) (all apples of one update
   are picked; the thesis's 5.3252 implies 5.3 apples per inference);
-- success: placed / attempts (the thesis's 79.2 %) and placed / reachable apples;
+- success: placed / attempts (the thesis's 79.2 %), placed / attempts that moved the arm (a
+  detected apple out of reach costs an attempt that only plans), and placed / reachable apples;
 - hard collision rate: attempts with at least one hard contact / attempts (also over the attempts
   in which the arm moved: a failed plan moves nothing and cannot collide);
 - repeatability: the std of the estimated centre of the same true apple over its attempts.
@@ -151,6 +152,7 @@ def metrics(runs: list[SceneRun]) -> dict[str, Any]:
         "outcomes": outcomes,
         "success_rate_attempts": n_placed / len(att) if att else None,
         "success_rate_reachable": n_placed / reachable if reachable else None,
+        "success_rate_moving": n_placed / len(moving) if moving else None,
         "hard_collision_rate": sum(1 for a in att if int(a.get("hard_contacts", 0)) > 0) / len(att) if att else None,
         "hard_collision_rate_moving": (sum(1 for a in moving if int(a.get("hard_contacts", 0)) > 0) / len(moving)
                                        if moving else None),
@@ -207,6 +209,8 @@ def markdown_table(results: dict[str, dict[str, Any]]) -> str:
         lambda r: _fmt(r.get("hard_collision_rate_moving"), "{:.1f}", 100))
     row("success rate [% of attempts]", f"{100 * T['success_rate_attempts']:.2f}", "",
         lambda r: _fmt(r["success_rate_attempts"], "{:.1f}", 100))
+    row("success rate [% of attempts that moved the arm]", "—", "",
+        lambda r: _fmt(r.get("success_rate_moving"), "{:.1f}", 100))
     row("success rate [% of reachable apples]", "—", "≥ 95", lambda r: _fmt(r["success_rate_reachable"], "{:.1f}", 100))
     row("apple position error vs truth, median / p90 [mm]", "— (no ground truth)", "",
         lambda r: f"{_fmt(r['position_error_mm']['median'], '{:.1f}')} / {_fmt(r['position_error_mm']['p90'], '{:.1f}')}")

@@ -335,10 +335,13 @@ def summarise(recs: list[dict]) -> dict:
     ok = [r for r in recs if r["ok"]]
     reach = [r for r in recs if r["reachable"]]
     t = np.array([r["plan_ms"] for r in recs]) if recs else np.zeros(1)
+    tr = np.array([r["plan_ms"] for r in reach]) if reach else np.zeros(1)
     checks = sum(r["checks"] for r in recs)
     return {
         "queries": len(recs),
-        "plan_ms": {"median": float(np.median(t)), "p95": float(np.percentile(t, 95)), "mean": float(np.mean(t))},
+        # harvest query (apple + box) time over the apples the twin says are reachable
+        "plan_ms": {"median": float(np.median(tr)), "p95": float(np.percentile(tr, 95)), "mean": float(np.mean(tr))},
+        "plan_ms_all_queries": {"median": float(np.median(t)), "p95": float(np.percentile(t, 95))},
         "apple_plan_ms": {"median": float(np.median([r["apple_plan_ms"] for r in recs]))},
         "success_rate_reachable": (sum(r["ok"] for r in reach) / len(reach)) if reach else None,
         "success_rate_all": len(ok) / len(recs) if recs else None,

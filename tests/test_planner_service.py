@@ -22,7 +22,15 @@ from pomona.common.messages import (
     PlanRequest,
     StopRequest,
 )
-from pomona.common.transport import Latest, RemoteError, TransportConfig, TypedPublisher, open_session, query
+from pomona.common.transport import (
+    Latest,
+    QueryTimeout,
+    RemoteError,
+    TransportConfig,
+    TypedPublisher,
+    open_session,
+    query,
+)
 from pomona.sim.generate import START_JOINTS_RAD, generate_scene
 
 
@@ -62,16 +70,24 @@ def test_service_plans_and_rejects_bad_requests():
         # a scene update: oracle clouds of a twin scene; then plan to an apple
         sc = generate_scene(1010)
         clouds, apples = bench.oracle_perception(sc)
-        pubs = {}
-        for c in clouds:
-            key = ks.perception_cloud(PixelClass(int(c.class_id[0])))
-            pubs[key] = TypedPublisher(session, key, LabeledPointCloud)
-            pubs[key].put(c)
-        TypedPublisher(session, ks.perception_apples, AppleList).put(apples)
-        end = time.monotonic() + 30
-        s = summary.wait(20.0)
-        while s.n_apples != len(sc.apples) and time.monotonic() < end:  # clouds and apples arrive apart
-            s = summary.wait(20.0, newer_than=summary.count)
+        pubs = {ks.perception_cloud(PixelClass(int(c.class_id[0]))): TypedPublisher(
+            session, ks.perception_cloud(PixelClass(int(c.class_id[0]))), LabeledPointCloud) for c in clouds}
+        apples_pub = TypedPublisher(session, ks.perception_apples, AppleList)
+        time.sleep(0.5)  # let the new publishers' routes settle before the first put
+        end = time.monotonic() + 40
+        s = None
+        while time.monotonic() < end:  # (re)publish one perception update until the planner shows it
+            for c in clouds:
+                pubs[ks.perception_cloud(PixelClass(int(c.class_id[0])))].put(c)
+            apples_pub.put(apples)
+            try:
+                s = summary.wait(8.0, newer_than=summary.count)
+                while s.n_apples != len(sc.apples):
+                    s = summary.wait(4.0, newer_than=summary.count)
+                break
+            except QueryTimeout:
+                continue
+        assert s is not None
         assert s.n_apples == len(sc.apples) and s.n_hard_voxels > 1000
         traj = Latest(session, ks.planner_trajectory, JointTrajectory)
         rep = query(session, ks.planner_plan, PlanRequest("x9", q0, "apple", apple_id=9, timeout_s=10.0),
