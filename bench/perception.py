@@ -14,7 +14,9 @@ the oracle otherwise; the JSON says which (``segmentation``).
 
 Accuracy: every estimated apple is matched to a twin apple (oracle: by id; model: the twin
 instance with the largest overlap, IoU >= 0.5) and its centre and radius errors are taken for
-both estimators on the same points: ``robust`` and ``thesis_baseline``.
+both estimators on the same points: ``robust`` and ``thesis_baseline``. Unmatched estimates
+(false positives, fragments) have no error there; ``all_estimates_nearest_centre_mm`` gives,
+for every estimate, the distance to the nearest true apple centre.
 
 Writes ``DIR/perception.json`` and ``DIR/perception_errors.png`` (error CDFs).
 """
@@ -124,6 +126,7 @@ class FrameResult:
     n_detections: int
     n_visible: int
     errors: list[dict[str, Any]]
+    nearest: list[dict[str, Any]]
 
 
 def match_instances(seg: Segmentation, truth_instance: np.ndarray, min_iou: float = 0.5) -> dict[int, int]:
@@ -200,8 +203,18 @@ def run_frame(seed: int, render: SimRenderReply, truth: SimGroundTruth, segment:
             row[f"{m}_centre_mm"] = 1e3 * float(np.linalg.norm(fit.centre_m - gt.centre_world_m))
             row[f"{m}_radius_mm"] = 1e3 * abs(fit.radius_m - gt.radius_m)
         errors.append(row)
+    # every estimate, matched or not: distance to the nearest true apple centre (false positives and
+    # fragments of one apple included, so the matched-only errors above are not the whole story)
+    centres = np.array([a.centre_world_m for a in truth.apples]) if truth.apples else np.zeros((0, 3))
+    nearest = []
+    for est in result.estimates:
+        row = {"seed": seed, "instance_id": est.instance_id, "matched": est.instance_id in mapping}
+        for m, fit in est.fits_world.items():
+            d = np.linalg.norm(centres - fit.centre_m, axis=1) if len(centres) else np.array([np.inf])
+            row[f"{m}_nearest_centre_mm"] = 1e3 * float(d.min())
+        nearest.append(row)
     n_visible = int((visible_px >= cfg.min_apple_pixels).sum())
-    return FrameResult(seed, timings, len(result.detections), n_visible, errors)
+    return FrameResult(seed, timings, len(result.detections), n_visible, errors, nearest)
 
 
 # --------------------------------------------------------------------------- report
@@ -218,6 +231,9 @@ def summarise(results: list[FrameResult], meta: dict[str, Any]) -> dict[str, Any
     out["inference_ms"] = per_stage["inference"]
     out["centre_error_mm"] = {m: _stats([e[f"{m}_centre_mm"] for e in errors]) for m in ap.METHODS}
     out["radius_error_mm"] = {m: _stats([e[f"{m}_radius_mm"] for e in errors]) for m in ap.METHODS}
+    nearest = [e for r in results for e in r.nearest]
+    out["all_estimates_nearest_centre_mm"] = {m: _stats([e[f"{m}_nearest_centre_mm"] for e in nearest])
+                                              for m in ap.METHODS}
     out["apples"] = {"matched": len(errors), "detections": sum(r.n_detections for r in results),
                      "visible_in_truth": sum(r.n_visible for r in results)}
     out["targets"] = {"update_scene_ms_median": 150.0, "inference_ms_median": 60.0, "centre_error_mm_median": 5.0,
@@ -225,6 +241,9 @@ def summarise(results: list[FrameResult], meta: dict[str, Any]) -> dict[str, Any
     out["frames"] = [{"seed": r.seed, "timings_ms": r.timings_ms, "n_detections": r.n_detections,
                       "n_visible": r.n_visible} for r in results]
     out["per_apple"] = errors
+    out["per_estimate"] = nearest
+    far = [e for e in nearest if e["robust_nearest_centre_mm"] > 10.0]
+    out["estimates_over_10mm_from_any_apple"] = {"n": len(far), "of": len(nearest)}
     return out
 
 

@@ -13,7 +13,6 @@ Every returned segment is executed in the twin, in-process (``pomona.sim.judge.e
 ``pomona.sim.world.World`` of the scene: sub-steps of at most 2 mm rad per joint, every contact
 recorded); hard contacts are trunk, branch, pole, wire, ground, platform, box and the arm itself.
 "Reachable" is the twin's own ground truth (``pomona.sim.reachability``, docs/SCENES.md).
-``GroundTruthJudge`` below is a second, planner-side judge with exact coal primitives (used by tests).
 """
 
 from __future__ import annotations
@@ -23,12 +22,10 @@ import json
 import os
 import platform
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from pomona.common import frames
-from pomona.common import robot as robot_lib
 from pomona.common.messages import AppleDetection, AppleList, LabeledPointCloud, PixelClass, PlanRequest
 
 START_KEY = "start"
@@ -122,123 +119,6 @@ def scene_config_for(scene):
                                                st.box.wall_thickness_m),
                        box_drop_world_m=(st.box.centre_m[0], st.box.centre_m[1],
                                          st.box.centre_m[2] + st.box.wall_height_m + 0.13))
-
-
-# ----------------------------------------------------------------------------- ground-truth judge
-
-@dataclass
-class JudgeResult:
-    hard: list[str]
-    soft: list[str]
-
-
-class GroundTruthJudge:
-    """Exact coal primitives of the twin's scene (world frame) against unpadded robot shapes."""
-
-    def __init__(self, scene) -> None:
-        import coal
-
-        self.coal = coal
-        self.robot = robot_lib.Gen3Lite()
-        st = scene.station
-        self.T_world_base = frames.make_transform(frames.rot_z(st.base_yaw_rad), st.base_m)
-        objs: list[tuple[str, bool, object, np.ndarray, np.ndarray, np.ndarray]] = []  # name, hard, geom, T, lo, hi
-
-        def add(name, hard, geom, T, half_extent):
-            c = T[:3, 3]
-            objs.append((name, hard, geom, T, c - half_extent, c + half_extent))
-
-        def capsule(name, hard, p0, p1, r):
-            p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
-            d = p1 - p0
-            T = frames.make_transform(frames.frame_from_z_axis(d / np.linalg.norm(d)), (p0 + p1) / 2)
-            add(name, hard, coal.Capsule(r, float(np.linalg.norm(d))), T, np.abs(d) / 2 + r)
-
-        for b in scene.branches:
-            capsule(b.name, True, b.p0_m, b.p1_m, b.radius_m)
-        for w in scene.wires:
-            capsule(w.name, True, w.p0_m, w.p1_m, w.radius_m)
-        for p in scene.poles:
-            capsule(p.name, True, p.base_m, (p.base_m[0], p.base_m[1], p.base_m[2] + p.height_m), p.radius_m)
-        for a in scene.apples:
-            add(a.name, False, coal.Sphere(a.radius_m), frames.make_transform(None, a.centre_m),
-                np.full(3, a.radius_m))
-        px, py = st.platform_centre_xy_m
-        hx, hy = st.platform_half_m
-        hz = st.base_m[2] / 2
-        add("platform", True, coal.Box(2 * hx, 2 * hy, 2 * hz), frames.make_transform(None, (px, py, hz)),
-            np.array([hx, hy, hz]))
-        add("ground", True, coal.Box(20, 20, 1.0), frames.make_transform(None, (0, 0, -0.5)), np.array([10, 10, 0.5]))
-        bx = st.box
-        t, h = bx.wall_thickness_m, bx.wall_height_m
-        ix, iy = bx.inner_half_m
-        cx, cy, cz = bx.centre_m
-        for name, c, he in (("box_floor", (cx, cy, cz - t / 2), (ix + t, iy + t, t / 2)),
-                            ("box_wall", (cx + ix + t / 2, cy, cz + h / 2), (t / 2, iy + t, h / 2)),
-                            ("box_wall", (cx - ix - t / 2, cy, cz + h / 2), (t / 2, iy + t, h / 2)),
-                            ("box_wall", (cx, cy + iy + t / 2, cz + h / 2), (ix + t, t / 2, h / 2)),
-                            ("box_wall", (cx, cy - iy - t / 2, cz + h / 2), (ix + t, t / 2, h / 2))):
-            add(name, True, coal.Box(*(2 * np.array(he))), frames.make_transform(None, c), np.array(he))
-        self.objs = objs
-        self.lo = np.array([o[4] for o in objs])
-        self.hi = np.array([o[5] for o in objs])
-        self.req = coal.CollisionRequest()
-
-    def _shape_geom(self, s):
-        c = self.coal
-        if s.kind == "capsule":
-            return c.Capsule(s.radius_m, 2 * s.half_length_m), np.full(3, s.half_length_m + s.radius_m)
-        he = np.asarray(s.half_extents_m)
-        return c.Box(*(2 * he)), np.full(3, float(np.linalg.norm(he)))
-
-    def contacts(self, q: np.ndarray, target_apple: str | None, fixed=("base_link", "shoulder_link")) -> JudgeResult:
-        c = self.coal
-        hard, soft = [], []
-        for s in self.robot.collision_shapes_world(q, T_world_base=self.T_world_base):
-            g, ext = self._shape_geom(s)
-            T = s.T_frame_shape
-            lo, hi = T[:3, 3] - ext, T[:3, 3] + ext
-            near = np.nonzero(np.all(self.lo <= hi, axis=1) & np.all(self.hi >= lo, axis=1))[0]
-            if not len(near):
-                continue
-            tf = c.Transform3s(T[:3, :3], T[:3, 3])
-            for k in near:
-                name, is_hard, geom, To = self.objs[k][:4]
-                if name == target_apple or (s.link in fixed and name == "platform"):
-                    continue
-                res = c.CollisionResult()
-                if c.collide(g, tf, geom, c.Transform3s(To[:3, :3], To[:3, 3]), self.req, res):
-                    (hard if is_hard else soft).append(f"{s.link}~{name}")
-        return JudgeResult(hard, soft)
-
-    def judge_trajectory(self, positions: np.ndarray, target_apple: str | None, step_m: float = 0.002) -> JudgeResult:
-        from pomona.services.planner.robot_model import displacement_bound_m
-
-        hard, soft = set(), set()
-        for i in range(len(positions) - 1):
-            n = max(1, int(np.ceil(float(displacement_bound_m(positions[i + 1] - positions[i])) / step_m)))
-            for t in np.arange(0 if i == 0 else 1, n + 1) / n:
-                r = self.contacts(positions[i] + t * (positions[i + 1] - positions[i]), target_apple)
-                hard.update(r.hard)
-                soft.update(r.soft)
-        return JudgeResult(sorted(hard), sorted(soft))
-
-
-def gt_reachable(judge: GroundTruthJudge, planner, apple_id: int, q_start: np.ndarray) -> bool:
-    """A pre-grasp + straight approach exists that the ground truth finds free of hard contact."""
-    from pomona.services.planner.cartesian import straight_line
-    from pomona.services.planner.goals import IkTarget, default_seeds, pregrasp_target, solve_many
-
-    a = planner.scene.apples[apple_id]
-    grasp = IkTarget(a.centre_base_m, a.approach_base)
-    pre = pregrasp_target(grasp, planner.config.backoff_m)
-    for q in solve_many(planner.ik, pre, default_seeds(q_start, np.random.default_rng(apple_id), 10)):
-        line = straight_line(planner.ik, q, pre, grasp)
-        if line is None:
-            continue
-        if not judge.judge_trajectory(line[::4] if len(line) > 8 else line, f"apple_{apple_id}", 0.004).hard:
-            return True
-    return False
 
 
 # ----------------------------------------------------------------------------- the run

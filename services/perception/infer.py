@@ -135,9 +135,13 @@ def pad_to_multiple(rgb: np.ndarray, m: int = STRIDE_MULTIPLE) -> np.ndarray:
 
 
 def semantic_from_logits(logits: torch.Tensor, thresholds: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-    """(C, H, W) logits -> (class_map uint8, confidence float32), thresholds applied."""
-    prob = torch.softmax(logits.float(), dim=0)
-    conf, cls = prob.max(dim=0)
+    """(C, H, W) logits -> (class_map uint8, confidence float32), thresholds applied.
+
+    confidence = max softmax probability = 1 / sum_c exp(l_c - l_max) (no full softmax needed).
+    """
+    logits = logits.float()
+    lmax, cls = logits.max(dim=0)
+    conf = torch.exp(logits - lmax).sum(dim=0).reciprocal_()
     thr = torch.from_numpy(thresholds)[cls]
     cls = torch.where(conf >= thr, cls, torch.zeros_like(cls))
     return cls.to(torch.uint8), conf
@@ -165,41 +169,54 @@ def group_instances(
     params: GroupingParams,
 ) -> tuple[np.ndarray, list[InstanceMask]]:
     """Assign APPLE pixels to centre peaks. Shapes: class_map (H, W); heat (1, h, w); offset (2, h, w)."""
-    h_full, w_full = class_map.shape
+    cls_np = class_map.numpy()
+    conf_np = confidence.numpy()
+    h_full, w_full = cls_np.shape
     instance_map = np.full((h_full, w_full), -1, np.int32)
-    apple = class_map == int(PixelClass.APPLE)
-    ys, xs = torch.nonzero(apple, as_tuple=True)
-    if ys.numel() == 0:
+    ys, xs = np.nonzero(cls_np == int(PixelClass.APPLE))
+    if ys.size == 0:
         return instance_map, []
     stride_y = h_full / heat_logits.shape[-2]
     stride_x = w_full / heat_logits.shape[-1]
-    centres, cscores = find_centres(heat_logits, params)
-    if centres.shape[0] == 0:
-        return _components_as_instances(apple.numpy(), confidence.numpy(), params)
-    cy = (ys.float() / stride_y).long().clamp_(0, offset.shape[-2] - 1)
-    cx = (xs.float() / stride_x).long().clamp_(0, offset.shape[-1] - 1)
-    vote_y = ys.float() + offset[0, cy, cx] * OFFSET_SCALE_PX
-    vote_x = xs.float() + offset[1, cy, cx] * OFFSET_SCALE_PX
-    centre_y = (centres[:, 0].float() + 0.5) * stride_y
-    centre_x = (centres[:, 1].float() + 0.5) * stride_x
+    centres_t, cscores_t = find_centres(heat_logits, params)
+    if centres_t.shape[0] == 0:
+        return _components_as_instances(cls_np == int(PixelClass.APPLE), conf_np, params)
+    centres = centres_t.numpy().astype(np.float32)
+    cscores = cscores_t.numpy()
+    off = offset.numpy()
+    cy = np.minimum((ys / stride_y).astype(np.int64), off.shape[-2] - 1)
+    cx = np.minimum((xs / stride_x).astype(np.int64), off.shape[-1] - 1)
+    vote_y = ys.astype(np.float32) + off[0, cy, cx] * np.float32(OFFSET_SCALE_PX)
+    vote_x = xs.astype(np.float32) + off[1, cy, cx] * np.float32(OFFSET_SCALE_PX)
+    centre_y = (centres[:, 0] + 0.5) * np.float32(stride_y)
+    centre_x = (centres[:, 1] + 0.5) * np.float32(stride_x)
     d2 = (vote_y[:, None] - centre_y[None]) ** 2 + (vote_x[:, None] - centre_x[None]) ** 2
-    d2_min, owner = d2.min(dim=1)
-    far = d2_min > params.max_vote_dist_px ** 2
-    counts = torch.bincount(owner[~far], minlength=centres.shape[0])
-    conf_sum = torch.bincount(owner[~far], weights=confidence[ys, xs][~far].double(), minlength=centres.shape[0])
+    owner = d2.argmin(axis=1)
+    far = d2[np.arange(owner.size), owner] > params.max_vote_dist_px ** 2
+    n_c = centres.shape[0]
+    near = ~far
+    counts = np.bincount(owner[near], minlength=n_c)
+    conf_px = conf_np[ys, xs].astype(np.float64)
+    conf_sum = np.bincount(owner[near], weights=conf_px[near], minlength=n_c)
     keep = counts >= params.min_instance_px
-    new_id = torch.full((centres.shape[0],), -1, dtype=torch.long)
-    new_id[keep] = torch.arange(int(keep.sum()))
-    ids = torch.where(far, torch.full_like(owner, -1), new_id[owner])
-    instance_map[ys.numpy(), xs.numpy()] = ids.numpy().astype(np.int32)
+    new_id = np.full(n_c, -1, np.int64)
+    new_id[keep] = np.arange(int(keep.sum()))
+    ids = np.where(far, -1, new_id[owner])
+    instance_map[ys, xs] = ids
     instances = []
-    for k in torch.nonzero(keep)[:, 0].tolist():
-        score = float(cscores[k]) * float(conf_sum[k] / counts[k])
-        instances.append(InstanceMask(int(new_id[k]), instance_map == int(new_id[k]), score))
+    sel = ids >= 0
+    order = np.argsort(ids[sel], kind="stable")
+    ys_s, xs_s, ids_s = ys[sel][order], xs[sel][order], ids[sel][order]
+    bounds = np.searchsorted(ids_s, np.arange(int(keep.sum()) + 1))
+    for k in np.flatnonzero(keep):
+        i = int(new_id[k])
+        mask = np.zeros((h_full, w_full), bool)
+        mask[ys_s[bounds[i]: bounds[i + 1]], xs_s[bounds[i]: bounds[i + 1]]] = True
+        instances.append(InstanceMask(i, mask, float(cscores[k]) * float(conf_sum[k] / counts[k])))
     if bool(far.any()):
         leftover = np.zeros((h_full, w_full), bool)
-        leftover[ys[far].numpy(), xs[far].numpy()] = True
-        _, extra = _components_as_instances(leftover, confidence.numpy(), params)
+        leftover[ys[far], xs[far]] = True
+        _, extra = _components_as_instances(leftover, conf_np, params)
         base = len(instances)
         for inst in extra:
             instance_map[inst.mask] = base + inst.id

@@ -75,7 +75,8 @@ class CollisionChecker:
                 "attached_apple", tool.parentJoint, tool.placement, coal.Sphere(self.config.attached_radius_m)))
         env_ids: list[tuple[int, bool]] = []  # (geometry id, is_platform)
         res = scene.config.resolution_m
-        voxels = scene.hard_voxels_excluding(target_apple_id)
+        clear = scene.config.held_clear_margin_m if self.config.attached_radius_m > 0 else None
+        voxels = scene.hard_voxels_excluding(target_apple_id, clear)
         self.n_voxels = int(voxels.shape[0])
         if self.n_voxels:
             octree = coal.makeOctree(np.ascontiguousarray(voxels, dtype=np.float64), res)
@@ -157,18 +158,6 @@ class CollisionChecker:
         return not bool(np.any(res))
 
     # ---------------------------------------------------------------- edges and paths
-    def edge_samples(self, qa: np.ndarray, qb: np.ndarray, include_start: bool = False,
-                     step_m: float | None = None) -> np.ndarray:
-        d = float(rm.displacement_bound_m(qb - qa))
-        n = max(1, int(np.ceil(d / (step_m or self.config.step_m))))
-        t = np.arange(0 if include_start else 1, n + 1) / n
-        return qa + t[:, None] * (qb - qa)
-
-    def path_samples(self, path: np.ndarray, step_m: float | None = None) -> np.ndarray:
-        path = np.asarray(path, float)
-        parts = [path[:1]] + [self.edge_samples(path[i], path[i + 1], step_m=step_m) for i in range(len(path) - 1)]
-        return np.concatenate(parts)
-
     def param_samples(self, path: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
         """Samples on a polyline, evenly spaced in its path parameter u (m): the cumulative
         displacement bound, so that no robot point moves more than |u_i - u_j| between samples i and j.

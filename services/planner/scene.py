@@ -77,9 +77,12 @@ class SceneConfig:
     box_drop_world_m: tuple[float, float, float] = (-0.30, -0.25, 0.80)  # tool_frame above the box, z down
     petiole_length_m: float = 0.035
     petiole_radius_m: float = 0.004
-    # hard voxels this close to the target apple's surface are dropped (perception noise on its rim, and
-    # the held apple starts its retreat touching its own petiole): >= pad + half a voxel diagonal
-    target_clear_margin_m: float = 0.02
+    # hard points this close to the target apple's surface are dropped: perception noise on its rim
+    target_clear_margin_m: float = 0.005
+    # ... and, for the held apple only (retreat, box), this close: it starts the retreat touching its own
+    # petiole and twig (>= pad + half a voxel diagonal). The gripper on the retreat retraces the approach,
+    # which was checked with the small margin above.
+    held_clear_margin_m: float = 0.02
     apple_resolution_m: float = 0.005  # voxel size of the non-target apple spheres and petioles
     # nothing of the robot (held apple included) gets farther than this from the shoulder centre
     # (base_link (0, 0, 0.24325)): 0.03 joint_2 offset + 0.769 tool_frame bound + fingers, apple, margin
@@ -125,22 +128,19 @@ class PlanningScene:
     def n_soft_voxels(self) -> int:
         return int(self.soft_grid.sum())
 
-    def hard_voxels_excluding(self, apple_id: int | None) -> np.ndarray:
-        """Hard voxels, minus those within the target apple (perception noise on its surface)."""
-        if apple_id is None or apple_id not in self.apples:
-            return self.hard_voxels_base_m
-        a = self.apples[apple_id]
-        keep = np.linalg.norm(self.hard_voxels_base_m - a.centre_base_m, axis=1) > (
-            a.radius_m + self.config.target_clear_margin_m)
-        return self.hard_voxels_base_m[keep]
+    def hard_voxels_excluding(self, apple_id: int | None, margin_m: float | None = None) -> np.ndarray:
+        """Hard voxels, minus those within ``margin_m`` (default ``target_clear_margin_m``) of the apple."""
+        return self._excluding(self.hard_voxels_base_m, apple_id, margin_m)
 
-    def hard_points_excluding(self, apple_id: int | None) -> np.ndarray:
+    def hard_points_excluding(self, apple_id: int | None, margin_m: float | None = None) -> np.ndarray:
+        return self._excluding(self.hard_points_base_m, apple_id, margin_m)
+
+    def _excluding(self, pts: np.ndarray, apple_id: int | None, margin_m: float | None) -> np.ndarray:
         if apple_id is None or apple_id not in self.apples:
-            return self.hard_points_base_m
+            return pts
         a = self.apples[apple_id]
-        keep = np.linalg.norm(self.hard_points_base_m - a.centre_base_m, axis=1) > (
-            a.radius_m + self.config.target_clear_margin_m)
-        return self.hard_points_base_m[keep]
+        m = self.config.target_clear_margin_m if margin_m is None else margin_m
+        return pts[np.linalg.norm(pts - a.centre_base_m, axis=1) > a.radius_m + m]
 
     def soft_occupied(self, points_base_m: np.ndarray) -> np.ndarray:
         """Leaf occupancy (bool) at ``points_base_m`` (..., 3)."""

@@ -139,7 +139,8 @@ class TrajectoryValidator:
         from scipy.spatial import cKDTree
 
         self.resolution_m = resolution_m
-        self.points = scene.hard_points_excluding(target_apple_id)
+        clear = scene.config.held_clear_margin_m if attached_radius_m > 0 else None
+        self.points = scene.hard_points_excluding(target_apple_id, clear)
         self.tree = cKDTree(self.points) if len(self.points) else None
         prims: list[tuple[str, fcl.CollisionObject, np.ndarray, np.ndarray, bool]] = []  # name, obj, lo, hi, cell
         for a in scene.apples.values():
