@@ -1,7 +1,7 @@
 """``pomona bench perception``: scene-update speed and apple accuracy on held-out twin scenes.
 
     pomona bench perception --seeds 1000-1019 --out DIR [--mode auto|model|oracle] [--weights P]
-                            [--device cpu|cuda] [--threads N] [--repeats N]
+                            [--device cpu|cuda] [--backend torch|onnx] [--threads N] [--repeats N]
 
 For each seed the twin (``pomona sim``, started here as its own process unless ``--robot-id``
 names a running one) is reset to the generated scene, and one labelled render at the start
@@ -281,7 +281,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=("auto", "model", "oracle"), default="auto")
     p.add_argument("--weights", help="model weights; default: the shipped models/pomona_segnet.pt")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--threads", type=int, default=1, help="CPU threads for inference (default 1)")
+    p.add_argument("--backend", choices=("torch", "onnx"), default="torch", help="inference backend")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per frame (the median is kept)")
     p.add_argument("--robot-id", help="use a twin already running under this robot id instead of starting one")
     return p
@@ -294,13 +295,14 @@ def _segmenter(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     if args.mode == "oracle" or (args.mode == "auto" and not weights.is_file()):
         why = "asked for" if args.mode == "oracle" else f"no weights at {weights}"
         return None, {"segmentation": "oracle", "segmentation_note": f"twin ground-truth labels ({why})"}
-    seg = Segmenter(weights, device=args.device, num_threads=args.threads)
+    seg = Segmenter(weights, device=args.device, num_threads=args.threads, backend=args.backend)
 
     def segment(frame: Any) -> Segmentation:
         return as_segmentation(seg.infer(frame.color), source="model")
 
     return segment, {"segmentation": "model", "model": {"weights": str(seg.weights_path), "sha256": seg.sha256,
-                                                         "device": args.device, "threads": args.threads}}
+                                                         "device": args.device, "threads": args.threads,
+                                                         "backend": args.backend}}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -129,7 +129,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--weights", default=None, help="checkpoint (default: the shipped models/pomona_segnet.pt)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--backend", choices=("torch", "onnx"), default="torch")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core machine)")
     p.add_argument("--max-width", type=int, default=640)
     p.add_argument("--limit", type=int, default=None)
     p.add_argument("--overlays", type=int, default=12, help="how many overlay PNGs to write")

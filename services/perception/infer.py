@@ -399,7 +399,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--weights", default=None)
     p.add_argument("--device", default="cpu")
     p.add_argument("--backend", default="torch", choices=("torch", "onnx", "both"))
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core machine)")
     p.add_argument("--bench", type=int, default=30, help="timed runs")
     p.add_argument("--image", default=None, help="an RGB image (default: a twin frame if available, else noise)")
     a = p.parse_args(sys.argv[1:] if argv is None else argv)

@@ -66,7 +66,7 @@ class TrainConfig:
     heat_weight: float = 1.0
     offset_weight: float = 1.0
     seed: int = 0
-    threads: int = 2
+    threads: int = 1  # on a shared 2-core machine, 2 torch threads were 5-8x slower than 1
     val_fraction: float = 0.1
     max_val: int = 16
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -395,7 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--optimizer", choices=("sgd", "adamw"), default="adamw")
     p.add_argument("--lr", type=float, default=None, help="default 3e-3 (adamw) or 0.05 (sgd)")
     p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core machine)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--warmup-steps", type=int, default=50)
     p.add_argument("--limit", type=int, default=None, help="use at most this many samples")

@@ -42,6 +42,7 @@ class PlannerConfig:
     # into a cluster without brushing them; every other apple stays a hard sphere. The twin counts apple
     # contacts as soft too.
     cluster_gap_m: float = 0.05
+    embedded_min_points: int = 5  # this many hard points inside 0.8 x the target's radius: refuse it
     free_roll_penalty_s: float = 1.0  # prefer fingers closing level (clear of the twig above the apple)
     leaf_weight_s: float = 0.25  # soft cost: a leaf voxel at a pre-grasp counts like this much motion time
     n_ik_random_seeds: int = 12
@@ -174,15 +175,18 @@ class Planner:
 
     def _time(self, checker: CollisionChecker, path: np.ndarray, label: str, problem: PlanProblem,
               info: dict[str, float]) -> JointTrajectory:
+        """The fastest valid timing: rest-to-rest edges (exactly on the checked path; time-optimal for
+        a single straight edge) or TOPP-RA along a spline (re-checked: it leaves the polyline)."""
         s = problem.request.speed_scale
+        linear = timing.time_linear(path, s, label)
         if problem.config.timing == "trapezoid" or len(path) == 2:
-            return timing.time_linear(path, s, label)
+            return linear
         for dense in (path, _subdivide(path, 4)):  # a spline through a denser polyline hugs it closer
             traj = timing.time_toppra(dense, s, label)
-            if traj is not None and checker.path_free(traj.positions_rad):
+            if traj is not None and traj.duration_s < linear.duration_s and checker.path_free(traj.positions_rad):
                 return traj
         info["toppra_rejected"] = info.get("toppra_rejected", 0) + 1
-        return timing.time_linear(path, s, label)
+        return linear
 
     # ------------------------------------------------------------------ solve
     def solve(self, problem: PlanProblem) -> PlanResult:
@@ -277,6 +281,11 @@ class Planner:
         last: PlanFailure | None = None
         if out_of_reach(IkTarget(apple.centre_base_m, apple.approach_base)):
             raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id} is out of reach", problem)
+        pts = self.scene.hard_points_base_m
+        inside = int(np.count_nonzero(np.linalg.norm(pts - apple.centre_base_m, axis=1) < 0.8 * apple.radius_m))
+        if inside >= cfg.embedded_min_points:  # hard points in the apple's core: it is stuck in a branch or pole
+            raise PlanFailure(PlanError.GOAL_IN_COLLISION,
+                              f"apple {apple.apple_id} overlaps a hard obstacle ({inside} hard points inside it)", problem)
         rng = np.random.default_rng(zlib.crc32(req.request_id.encode()) + 1)
         found: list[np.ndarray] = []
         axes = approach_axes(apple.approach_base, cfg.approach_cone_deg)
