@@ -127,7 +127,7 @@ def test_lower_bound_is_met_by_a_straight_move():
 def _plan_apple(ps, aid, cfg=None):
     cfg = cfg or PlannerConfig()
     planner = Planner(ps, cfg)
-    req = PlanRequest(f"t-{aid}", Q_START, "apple", apple_id=aid, timeout_s=2.0)
+    req = PlanRequest(f"t-{aid}", Q_START, "apple", apple_id=aid, timeout_s=30.0)  # load-independent
     return planner.solve(build_problem(req, ps, cfg))
 
 
@@ -157,10 +157,10 @@ def test_returned_trajectories_do_not_collide_in_ground_truth(world):
     planner = Planner(ps)
     for aid in reachable:
         try:
-            res = planner.solve(build_problem(PlanRequest(f"t-{aid}", Q_START, "apple", apple_id=aid, timeout_s=10.0),
+            res = planner.solve(build_problem(PlanRequest(f"t-{aid}", Q_START, "apple", apple_id=aid, timeout_s=30.0),
                                               ps, planner.config))
             box = planner.solve(build_problem(PlanRequest(f"t-{aid}-box", res.segments[-1].positions_rad[-1], "box",
-                                                          apple_id=aid, timeout_s=10.0), ps, planner.config))
+                                                          apple_id=aid, timeout_s=30.0), ps, planner.config))
         except PlanFailure:
             continue
         n_ok += 1

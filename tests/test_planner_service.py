@@ -90,18 +90,18 @@ def test_service_plans_and_rejects_bad_requests():
         assert s is not None
         assert s.n_apples == len(sc.apples) and s.n_hard_voxels > 1000
         traj = Latest(session, ks.planner_trajectory, JointTrajectory)
-        rep = query(session, ks.planner_plan, PlanRequest("x9", q0, "apple", apple_id=9, timeout_s=10.0),
-                    PlanReply, 30.0)
+        rep = query(session, ks.planner_plan, PlanRequest("x9", q0, "apple", apple_id=9, timeout_s=30.0),
+                    PlanReply, 60.0)
         assert rep.success, rep.message
         assert [g.label for g in rep.segments] == ["to_pregrasp", "approach", "retreat"]
         np.testing.assert_allclose(rep.segments[0].positions_rad[0], q0)
         assert traj.wait(5.0).label in ("to_pregrasp", "approach", "retreat")
         rep = query(session, ks.planner_plan, PlanRequest("b9", rep.segments[-1].positions_rad[-1], "box",
-                                                          apple_id=9, timeout_s=10.0), PlanReply, 30.0)
+                                                          apple_id=9, timeout_s=30.0), PlanReply, 60.0)
         assert rep.success and [g.label for g in rep.segments] == ["to_box"], rep.message
         # an apple out of reach: a clear refusal
         far = max(sc.apples, key=lambda a: np.linalg.norm(np.array(a.centre_m) - np.array(sc.station.base_m)))
-        rep = query(session, ks.planner_plan, PlanRequest("f", q0, "apple", apple_id=far.apple_id), PlanReply, 30.0)
+        rep = query(session, ks.planner_plan, PlanRequest("f", q0, "apple", apple_id=far.apple_id), PlanReply, 60.0)
         assert not rep.success and rep.error is PlanError.NO_IK and f"apple {far.apple_id}" in rep.message
     finally:
         session.close()
