@@ -22,7 +22,7 @@ SHIPPED_MODEL = Path(__file__).resolve().parent.parent / "models"
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pomona demo", description=__doc__.splitlines()[0])
-    p.add_argument("--seed", type=int, default=1051, help="the generated scene (default 1051, a held-out seed)")
+    p.add_argument("--seed", type=int, default=1055, help="the generated scene (default 1055, a held-out seed)")
     p.add_argument("--scene", default=None, help="a scene file instead of a generated scene")
     p.add_argument("--perception", choices=("model", "oracle"), default="model",
                    help="model: the shipped weights (default); oracle: the twin's labels (no model error)")
