@@ -16,10 +16,9 @@ from pathlib import Path
 
 import pytest
 import zenoh
-
 from pomona.common import messages as m
 from pomona.common.keys import KeySpace
-from pomona.common.transport import TransportConfig, open_session, query, serve, QueryTimeout, TypedPublisher
+from pomona.common.transport import QueryTimeout, TransportConfig, TypedPublisher, open_session, query, serve
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy" / "zenoh"
