@@ -165,7 +165,18 @@ def one_in_flight(lb: Loopback, put: Callable[[], None], n: int, label: str, tim
         if not lb.arrived.wait(timeout_s):
             raise TimeoutError(f"{label}: no acknowledgement within {timeout_s} s")
 
-    for _ in range(3):  # warm-up: routes, buffers
+    # Warm-up: routes and buffers. The receiver's subscriber declaration can take a while to
+    # reach this process on a loaded machine, and a sample published before it arrives is
+    # dropped, so the first acknowledged put may need a few tries.
+    deadline = time.monotonic() + timeout_s
+    while True:
+        lb.arrived.clear()
+        put()
+        if lb.arrived.wait(0.5):
+            break
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{label}: no acknowledgement within {timeout_s} s")
+    for _ in range(2):
         once()
     return time_it(once, n, label)
 
