@@ -239,23 +239,11 @@ def netns_stack(hosts: TwoHosts, cfg: object, **kw: object) -> object:
     from pomona.launch import ServiceSpec, Stack
 
     class NetnsStack(Stack):
-        def _spawn(self, spec: ServiceSpec) -> None:
-            import threading
-
+        def _popen(self, spec: ServiceSpec, **kw: object) -> subprocess.Popen:
             on_gpu = spec.name in GPU_SERVICES
             ns = hosts.gpu_ns if on_gpu else hosts.robot_ns
             endpoint = hosts.router_endpoint_for_gpu if on_gpu else hosts.router_endpoint_for_robot
-            env = hosts.client_env(endpoint, self.env())
-            proc = hosts.popen(ns, spec.command(), env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                               text=True, bufsize=1, start_new_session=True)
-            self.procs[spec.name] = proc
-            fh = None
-            if self.log_dir is not None:
-                fh = (self.log_dir / f"{spec.name}.log").open("w", encoding="utf-8")
-                self._logs[spec.name] = fh
-            th = threading.Thread(target=self._pump, args=(spec.name, proc, fh), daemon=True)
-            th.start()
-            self._threads.append(th)
+            return hosts.popen(ns, spec.command(), hosts.client_env(endpoint, self.env()), **kw)
 
         def start(self) -> None:
             self._session = open_session(hosts.console_config())

@@ -196,7 +196,8 @@ def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, 
                     rec["path_length_rad"] = float(sum(np.abs(np.diff(s.positions_rad, axis=0)).sum() for s in segs))
                     rec["limit_violations"] = sum(len(timing.check_limits(s, req.speed_scale)) for s in segs)
                     if world is not None:  # the twin's judge: execute each segment, record every contact
-                        hard, soft = set(), set()
+                        hard: set[str] = set()
+                        soft: set[str] = set()
                         for s in segs:
                             world.set_arm(s.positions_rad[0])
                             jd = sim_judge.execute(world, s)

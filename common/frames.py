@@ -374,7 +374,7 @@ def matrix_to_pose(T: object) -> Pose:
     from .messages import Pose
 
     p, q = transform_to_pos_quat(T)
-    return Pose(position_m=p, quaternion_xyzw=q)  # type: ignore[call-arg]  # @register dataclass
+    return Pose(position_m=p, quaternion_xyzw=q)
 
 
 # --------------------------------------------------------------------------- frames from an axis

@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from pomona.common.keys import KeySpace
 from pomona.common.transport import LivenessWatcher, open_session
@@ -135,9 +135,13 @@ class Stack:
         for spec in self.specs:
             self._spawn(spec)
 
+    def _popen(self, spec: ServiceSpec, **kw: Any) -> subprocess.Popen:
+        """Start one service's process; subclasses change where (e.g. in a network namespace)."""
+        return subprocess.Popen(spec.command(), env=self.env(), **kw)
+
     def _spawn(self, spec: ServiceSpec) -> None:
-        proc = subprocess.Popen(spec.command(), env=self.env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                text=True, bufsize=1, start_new_session=True)
+        proc = self._popen(spec, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+                           start_new_session=True)
         self.procs[spec.name] = proc
         fh = None
         if self.log_dir is not None:

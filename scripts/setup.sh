@@ -31,7 +31,7 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
     python -m pip install -q --upgrade pip
     # The CPU build of torch first, so that nothing pulls a multi-GB CUDA build.
     python -m pip install -q "torch==2.13.0" || python -m pip install -q torch --index-url https://download.pytorch.org/whl/cpu
-    python -m pip install -q -e ".[dev,train,onnx]"
+    python -m pip install -q -e ".[dev,train,onnx,viz]"
     touch "$stamp"
 fi
 echo "[setup] ready: $(python --version), pomona $(python -c 'import pomona; print(pomona.__version__)')"

@@ -258,7 +258,7 @@ def _yolo_label_path(img: Path) -> Path:
 # ----------------------------------------------------------------------------- COCO
 
 
-def rle_decode_string(s: str) -> list[int]:
+def rle_decode_string(s: str | bytes) -> list[int]:
     """COCO's compressed RLE string (maskApi.c rleFrString) -> run lengths."""
     cnts: list[int] = []
     p = 0

@@ -314,9 +314,9 @@ class Segmenter:
             sem, heat, off = self._ort.run(None, {"image": np.ascontiguousarray(x)})
             return {"semantic": torch.from_numpy(sem), "heatmap": torch.from_numpy(heat), "offset": torch.from_numpy(off)}
         with torch.inference_mode():
-            x = torch.from_numpy(rgb).to(self.device).permute(2, 0, 1)[None].float()
-            x = (x / 127.5 - 1.0).contiguous(memory_format=torch.channels_last)
-            out = self.model(x)
+            xt = torch.from_numpy(rgb).to(self.device).permute(2, 0, 1)[None].float()
+            xt = (xt / 127.5 - 1.0).contiguous(memory_format=torch.channels_last)
+            out = self.model(xt)
             return {k: v.float().cpu().contiguous() for k, v in out.items()}
 
     def infer(self, rgb: np.ndarray) -> SegmentationResult:

@@ -130,6 +130,7 @@ class PomonaSegNet(nn.Module):
         self.inst = _conv_bn(c.c4, c.c4, 3, groups=c.c4)
         self.heat_head = nn.Conv2d(c.c4, 1, 1)
         self.offset_head = nn.Conv2d(c.c4, 2, 1)
+        assert self.heat_head.bias is not None  # nn.Conv2d(..., bias=True) by default
         nn.init.constant_(self.heat_head.bias, -4.0)  # start near "no centre anywhere"
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -334,13 +334,13 @@ def train(
         n_steps = 0
         for _ in bar:
             # with a time limit the schedule follows whichever runs out first: steps or time
-            progress = step / total
+            frac = step / total
             if time_limit_s is not None:
-                progress = max(progress, (time.perf_counter() - t_start) / time_limit_s)
-                if progress >= 1.0:
+                frac = max(frac, (time.perf_counter() - t_start) / time_limit_s)
+                if frac >= 1.0:
                     break
             for g in opt.param_groups:
-                g["lr"] = lr_at(step, total, cfg, progress)
+                g["lr"] = lr_at(step, total, cfg, frac)
             batch = sampler.next()
             losses = compute_losses(model(batch["image"]), batch, cfg)
             opt.zero_grad(set_to_none=True)

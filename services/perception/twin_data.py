@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import cv2
 import numpy as np
@@ -79,19 +79,19 @@ def randomise_scene(scene: Any, rng: np.random.Generator, strength: float = 1.0)
             for f in dataclasses.fields(obj):
                 v = getattr(obj, f.name)
                 if ("rgba" in f.name or f.name.endswith("_rgb")) and isinstance(v, tuple | list) and len(v) in (3, 4):
-                    changes[f.name] = type(v)(_jitter_rgba(v, rng, 0.12 * strength))
+                    changes[f.name] = cast(Any, type(v))(_jitter_rgba(v, rng, 0.12 * strength))
                 elif f.name == "rgba" and v is None and hasattr(obj, "colour_rgba"):
                     changes[f.name] = tuple(_jitter_rgba(obj.colour_rgba(), rng, 0.12 * strength))
                 elif f.name == "ambient" and isinstance(v, tuple | list) and len(v) == 3:
                     a = float(np.exp(rng.normal(0, 0.3 * strength)))
-                    changes[f.name] = type(v)(float(np.clip(c * a, 0, 1)) for c in v)
+                    changes[f.name] = cast(Any, type(v))(float(np.clip(c * a, 0, 1)) for c in v)
                 elif f.name == "diffuse" and isinstance(v, tuple | list) and len(v) == 3:
                     s = float(np.exp(rng.normal(0, 0.3 * strength)))
-                    changes[f.name] = type(v)(float(np.clip(c * s, 0, 1.5)) for c in v)
+                    changes[f.name] = cast(Any, type(v))(float(np.clip(c * s, 0, 1.5)) for c in v)
                 elif f.name == "direction" and isinstance(v, tuple | list) and len(v) == 3:
                     d = np.asarray(v, np.float64) + rng.normal(0, 0.3 * strength, 3)
-                    d = d / max(np.linalg.norm(d), 1e-9)
-                    changes[f.name] = type(v)(d.tolist())
+                    d = d / max(float(np.linalg.norm(d)), 1e-9)
+                    changes[f.name] = cast(Any, type(v))(d.tolist())
                 elif isinstance(v, list) and v and dataclasses.is_dataclass(v[0]):
                     changes[f.name] = [visit(x, depth + 1) for x in v]
                 elif dataclasses.is_dataclass(v):

@@ -101,8 +101,8 @@ class Planner:
         self.scene = scene
         self.config = config or PlannerConfig()
         self.ik = IkSolver()
-        self._checkers: dict[tuple[int | None, float], CollisionChecker] = {}
-        self._validators: dict[tuple[int | None, float], TrajectoryValidator] = {}
+        self._checkers: dict[tuple[int | None, float, bool], CollisionChecker] = {}
+        self._validators: dict[tuple[int | None, float, tuple[int, ...]], TrajectoryValidator] = {}
 
     def cluster_mates(self, apple_id: int) -> tuple[int, ...]:
         """Apples whose surface is within ``cluster_gap_m`` of this one's (touching clusters)."""

@@ -31,7 +31,7 @@ def leaf_cost(scene: PlanningScene, qs: np.ndarray) -> int:
         return 0
     m, fids = _model()
     d = m.createData()
-    pts = []
+    pts: list[np.ndarray] = []
     for q in qs:
         pin.framesForwardKinematics(m, d, q)
         pts.extend(d.oMf[f].translation for f in fids)

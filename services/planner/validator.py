@@ -228,7 +228,7 @@ class TrajectoryValidator:
                     else:
                         inside = np.linalg.norm(p - c[i], axis=1) <= bound
                     if np.any(inside):
-                        found.append((i, f"{sh.link}~hard_point"))
+                        found.append((int(i), f"{sh.link}~hard_point"))
                         break
             if not len(self.prims):
                 continue
