@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pomona.common.seeds import parse_seeds
 
 THESIS: dict[str, Any] = {  # table 6.6 and section 6.2.2 of the thesis
     "motion_time_s": {"mean": 9.9832, "q1": 7.8607, "q3": 11.4904, "std": 2.8259},
@@ -49,35 +50,6 @@ THESIS: dict[str, Any] = {  # table 6.6 and section 6.2.2 of the thesis
     "repeatability_std_cm": {"x": 1.4694, "y": 1.7841, "z": 1.5809, "all": 2.8003},
 }
 TARGETS = {"success_rate_reachable": 0.95, "hard_collision_rate": 0.01, "motion_time_s": 6.0, "scene_update_ms": 150.0}
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``"1-30"``, ``"4,8,15"`` or a mix (``"1-3,7"``) to a list of seeds, in order, no duplicates."""
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        if "-" in part[1:]:
-            a, b = part.split("-", 1) if not part.startswith("-") else (part, "")
-            try:
-                lo, hi = int(a), int(b)
-            except ValueError:
-                raise ValueError(f"seed range {part!r} must look like 1-30") from None
-            if hi < lo:
-                raise ValueError(f"seed range {part!r} is empty")
-            seeds = list(range(lo, hi + 1))
-        else:
-            try:
-                seeds = [int(part)]
-            except ValueError:
-                raise ValueError(f"seed {part!r} is not an integer (expected e.g. 1-30 or 4,8,15)") from None
-        for s in seeds:
-            if s not in out:
-                out.append(s)
-    if not out:
-        raise ValueError(f"no seeds in {text!r}")
-    return out
 
 
 @dataclass(frozen=True)

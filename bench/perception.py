@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 import zenoh
+from pomona.common import seeds as seeds_mod
 from pomona.common.codec import Message, decode, peek_schema
 from pomona.common.keys import KeySpace
 from pomona.common.messages import (
@@ -59,20 +60,11 @@ STAGES = ("inference", "masks", "deprojection", "apples", "publish")
 
 
 def parse_seeds(text: str) -> list[int]:
-    """``"1000-1004,1010"`` -> [1000, 1001, 1002, 1003, 1004, 1010]."""
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        lo, sep, hi = part.partition("-")
-        try:
-            out += list(range(int(lo), int(hi) + 1)) if sep else [int(lo)]
-        except ValueError:
-            raise SystemExit(f"--seeds takes numbers and ranges like 1000-1019,1030; got {part!r}") from None
-    if not out:
-        raise SystemExit("--seeds is empty")
-    return out
+    """``--seeds`` for this command line: the shared parser, exiting with its reason."""
+    try:
+        return seeds_mod.parse_seeds(text)
+    except seeds_mod.SeedListError as exc:
+        raise SystemExit(f"--seeds: {exc}") from None
 
 
 def _stats(values: list[float]) -> dict[str, float | int | None]:

@@ -27,22 +27,9 @@ from pathlib import Path
 import numpy as np
 from pomona.common import frames
 from pomona.common.messages import AppleDetection, AppleList, LabeledPointCloud, PixelClass, PlanRequest
+from pomona.common.seeds import parse_seeds
 
 START_KEY = "start"
-
-
-def parse_seeds(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if "-" in part:
-            a, b = part.split("-")
-            out += list(range(int(a), int(b) + 1))
-        elif part:
-            out.append(int(part))
-    if not out:
-        raise ValueError(f"no seeds in {text!r}; expected e.g. 1000-1029 or 4,8,15")
-    return out
 
 
 # ----------------------------------------------------------------------------- oracle perception

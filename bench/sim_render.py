@@ -23,7 +23,7 @@ from tqdm import tqdm
 def main(argv: list[str] | None = None) -> int:
     import pomona.sim  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
     from pomona.common.messages import SimRequest
-    from pomona.sim.gallery import parse_seeds
+    from pomona.common.seeds import parse_seeds
     from pomona.sim.generate import generate_scene
     from pomona.sim.noise import apply_depth_model
     from pomona.sim.server import Twin

@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from pomona.common.messages import PixelClass, SimRenderReply, SimRequest
+from pomona.common.seeds import parse_seeds
 from tqdm import tqdm
 
 from .generate import generate_scene
@@ -25,28 +26,6 @@ CLASS_BGR = {
     PixelClass.METAL_WIRE: (230, 230, 230),
     PixelClass.BACKGROUND: (160, 110, 60),
 }
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``"1-6"`` or ``"4,8,15"`` (or a mix, ``"1-3,9"``) to a list of seeds."""
-    out: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        try:
-            if "-" in part:
-                a, b = (int(x) for x in part.split("-", 1))
-                if b < a:
-                    raise ValueError
-                out.extend(range(a, b + 1))
-            else:
-                out.append(int(part))
-        except ValueError:
-            raise ValueError(f"seeds must look like '1-6' or '4,8,15', got {text!r}") from None
-    if not out or min(out) < 0:
-        raise ValueError(f"seeds must be non-negative integers, got {text!r}")
-    return out
 
 
 def depth_png(depth: np.ndarray, max_m: float = 3.0) -> np.ndarray:

@@ -10,28 +10,16 @@ from __future__ import annotations
 import argparse
 import sys
 
+from pomona.common import seeds as seeds_mod
 from pomona.services.perception.datasets import DatasetError, import_dataset
 
 
 def parse_seeds(text: str) -> list[int]:
-    """'10000-10009,10020,10030-10031' -> list of ints (ranges inclusive)."""
-    seeds: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        a, sep, b = part.partition("-")
-        try:
-            if sep:
-                lo, hi = int(a), int(b)
-                if hi < lo:
-                    raise ValueError
-                seeds.extend(range(lo, hi + 1))
-            else:
-                seeds.append(int(a))
-        except ValueError as e:
-            raise SystemExit(f"--seeds: expected a list like 10000-10099,10200, got {text!r}") from e
-    return seeds
+    """``--seeds`` for this command line: the shared parser, exiting with its reason."""
+    try:
+        return seeds_mod.parse_seeds(text)
+    except seeds_mod.SeedListError as exc:
+        raise SystemExit(f"--seeds: {exc}") from None
 
 
 def main(argv: list[str]) -> int:
