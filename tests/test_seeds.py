@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 
 import pytest
-
 from pomona.common.seeds import SeedListError, parse_seeds
 
 
