@@ -57,7 +57,8 @@ services:
     # The station of the twin's scene (seed 1), as `pomona up` passes it (pomona/launch.py: station_flags);
     # tests/test_compose.py checks these numbers against the scene. On the real robot, measure them.
     command: ["pomona", "planner", "--robot-id", "orchard1",
-              "--base-xyz", "0.0", "0.0", "0.75", "--base-yaw", "1.570796", "--box-xyz", "0.0", "-0.36", "0.76"]
+              "--base-xyz", "0.0", "0.0", "0.75", "--base-yaw", "1.570796", "--box-xyz", "0.35", "0.0", "0.76",
+              "--platform-centre-xy", "0.10", "-0.15", "--platform-half", "0.42", "0.40"]
 
   arm:
     <<: *pomona

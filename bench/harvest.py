@@ -254,7 +254,7 @@ def plots(results: dict[str, dict[str, Any]], per_mode_attempts: dict[str, list[
 
 def run_scene(scene: str, *, seed: int | None, scene_file: str | None, mode: str, out: Path, policy: str, order: str,
               time_factor: float, timeout_s: float, robot_id: str, extra_orch: tuple[str, ...] = (),
-              echo: bool = False) -> SceneRun:
+              echo: bool = False, extra_planner: tuple[str, ...] = ()) -> SceneRun:
     """One scene: start the stack, read the twin's truth, harvest, stop, collect."""
     from pomona.common.messages import SimGroundTruth, SimRequest
     from pomona.common.transport import TransportError, query
@@ -271,7 +271,7 @@ def run_scene(scene: str, *, seed: int | None, scene_file: str | None, mode: str
             "--no-autostart", "--quiet", *extra_orch)
     cfg = StackConfig(robot_id=robot_id, seed=seed, scene_file=scene_file, perception=mode, time_factor=time_factor,
                       orchestrator_args=orch, log_dir=str(out / f"{scene}.logs"),
-                      echo=("orchestrator",) if echo else (), show_health=echo)
+                      echo=("orchestrator",) if echo else (), show_health=echo, extra={"planner": extra_planner})
     stack = Stack(cfg)
     t0 = time.monotonic()
     stack.start()
@@ -350,7 +350,7 @@ def load_runs(mode_dir: Path) -> list[SceneRun]:
 
 def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, order: str, time_factor: float,
                      timeout_s: float, robot_id: str, echo: bool = False, progress=None,
-                     extra_orch: tuple[str, ...] = ()) -> list[SceneRun]:
+                     extra_orch: tuple[str, ...] = (), extra_planner: tuple[str, ...] = ()) -> list[SceneRun]:
     """Generated scenes share one station, so one stack serves them all: the twin is reset to each
     seed (``ks.sim_reset``) and a fresh orchestrator process harvests it. Saves the start-up of
     five processes per scene; every scene still starts from the twin's fresh state."""
@@ -364,7 +364,7 @@ def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, ord
 
     out.mkdir(parents=True, exist_ok=True)
     cfg = StackConfig(robot_id=robot_id, seed=seeds[0], perception=mode, time_factor=time_factor, orchestrator=False,
-                      log_dir=str(out / "stack.logs"), echo=(), show_health=echo)
+                      log_dir=str(out / "stack.logs"), echo=(), show_health=echo, extra={"planner": extra_planner})
     orch_station = station_flags(cfg).get("orchestrator", ())
     stack = Stack(cfg)
     stack.start()
@@ -479,6 +479,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-factor", type=float, default=0.0, help="sim arm: 0 = as fast as possible")
     p.add_argument("--views", type=int, default=None,
                    help="observation poses per scene (orchestrator --views; 1 = the thesis's single start pose)")
+    p.add_argument("--scene-memory", choices=("accumulate", "clear"), default=None,
+                   help="planner --scene-memory (default: the planner's, accumulate; clear = the thesis)")
+    p.add_argument("--retry-refusals", action="store_true",
+                   help="orchestrator --retry-refusals: retry permanent planner refusals (the earlier rule)")
+    p.add_argument("--survey", action="store_true",
+                   help="orchestrator --survey: look from every view before the first pick")
     p.add_argument("--timeout-per-scene-s", type=float, default=900.0)
     p.add_argument("--out", required=True)
     p.add_argument("--echo", action="store_true", help="show the orchestrator's live lines")
@@ -508,6 +514,11 @@ def main(argv: list[str] | None = None) -> int:
                 raise SystemExit(f"scene file {f!r} does not exist")
         scenes = [(Path(f).stem, None, os.path.abspath(f)) for f in args.scenes]
     extra_orch: tuple[str, ...] = () if args.views is None else ("--views", str(args.views))
+    if args.retry_refusals:
+        extra_orch += ("--retry-refusals",)
+    if args.survey:
+        extra_orch += ("--survey",)
+    extra_planner: tuple[str, ...] = () if args.scene_memory is None else ("--scene-memory", args.scene_memory)
     signal.signal(signal.SIGTERM, _interrupt)  # stop the stacks cleanly (their finally blocks run)
     results: dict[str, dict[str, Any]] = {}
     t_start = time.monotonic()
@@ -525,17 +536,20 @@ def main(argv: list[str] | None = None) -> int:
             runs = run_seeds_shared([s for _, s, _ in scenes if s is not None], mode=mode, out=out / mode,
                                     policy=args.policy, order=args.order, time_factor=args.time_factor,
                                     timeout_s=args.timeout_per_scene_s, robot_id=f"bench{os.getpid()}{mode}",
-                                    echo=args.echo, progress=progress, extra_orch=extra_orch)
+                                    echo=args.echo, progress=progress, extra_orch=extra_orch,
+                                    extra_planner=extra_planner)
         else:
             for k, (name, seed, file) in enumerate(scenes):
                 runs.append(run_scene(name, seed=seed, scene_file=file, mode=mode, out=out / mode, policy=args.policy,
                                       order=args.order, time_factor=args.time_factor,
                                       timeout_s=args.timeout_per_scene_s, robot_id=f"bench{os.getpid()}{mode[0]}{k}",
-                                      echo=args.echo, extra_orch=extra_orch))
+                                      echo=args.echo, extra_orch=extra_orch, extra_planner=extra_planner))
                 progress(runs)
         bar.close()
         results[mode] = _with_details(runs)
     write_outputs(out, results, {"scenes": [s[0] for s in scenes], "policy": args.policy, "order": args.order,
                                  "views": args.views, "time_factor": args.time_factor,
+                                 "scene_memory": args.scene_memory or "accumulate (planner default)",
+                                 "retry_refusals": args.retry_refusals, "survey": args.survey,
                                  "bench_wall_s": time.monotonic() - t_start})
     return 0

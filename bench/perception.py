@@ -18,12 +18,18 @@ both estimators on the same points: ``robust`` and ``thesis_baseline``. Unmatche
 (false positives, fragments) have no error there; ``all_estimates_nearest_centre_mm`` gives,
 for every estimate, the distance to the nearest true apple centre.
 
+Detections that reach the queue (those the plausibility check of ``apples.PlausibilityConfig`` lets
+through) are summarised apart: ``queued_centre_error_mm``, ``queued_nearest_centre_mm`` and
+``false_detections`` (queued detections more than 20 mm from every true apple centre);
+``rejected_estimates`` counts the others. ``--no-plausibility`` queues every fitted apple.
+
 Writes ``DIR/perception.json`` and ``DIR/perception_errors.png`` (error CDFs).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as _dt
 import json
 import os
@@ -32,6 +38,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -56,6 +63,7 @@ from pomona.services.perception.oracle import segmentation_from_render
 from pomona.services.perception.pipeline import PerceptionConfig, SceneUpdate, run_scene_update
 
 THESIS_UPDATE_SCENE_MS = 6840.0
+FALSE_DETECTION_MM = 20.0
 STAGES = ("inference", "masks", "deprojection", "apples", "publish")
 
 
@@ -189,6 +197,7 @@ def run_frame(seed: int, render: SimRenderReply, truth: SimGroundTruth, segment:
             continue
         gt = by_id[tid]
         row: dict[str, Any] = {"seed": seed, "apple_id": int(tid), "n_points": est.n_points,
+                               "queued": est.rejected is None,
                                "visible_px": int(visible_px[visible_ids == tid][0]) if tid in visible_ids else 0,
                                "true_radius_m": gt.radius_m}
         for m, fit in est.fits_world.items():
@@ -200,7 +209,8 @@ def run_frame(seed: int, render: SimRenderReply, truth: SimGroundTruth, segment:
     centres = np.array([a.centre_world_m for a in truth.apples]) if truth.apples else np.zeros((0, 3))
     nearest = []
     for est in result.estimates:
-        row = {"seed": seed, "instance_id": est.instance_id, "matched": est.instance_id in mapping}
+        row = {"seed": seed, "instance_id": est.instance_id, "matched": est.instance_id in mapping,
+               "queued": est.rejected is None, "rejected": est.rejected}
         for m, fit in est.fits_world.items():
             d = np.linalg.norm(centres - fit.centre_m, axis=1) if len(centres) else np.array([np.inf])
             row[f"{m}_nearest_centre_mm"] = 1e3 * float(d.min())
@@ -236,6 +246,24 @@ def summarise(results: list[FrameResult], meta: dict[str, Any]) -> dict[str, Any
     out["per_estimate"] = nearest
     far = [e for e in nearest if e["robust_nearest_centre_mm"] > 10.0]
     out["estimates_over_10mm_from_any_apple"] = {"n": len(far), "of": len(nearest)}
+    # what reaches the queue (the plausibility check rejects the rest, see apples.PlausibilityConfig)
+    method = meta.get("config", {}).get("method", ap.ROBUST)
+    queued = [e for e in nearest if e["queued"]]
+    out["queued_centre_error_mm"] = {m: _stats([e[f"{m}_centre_mm"] for e in errors if e["queued"]])
+                                     for m in ap.METHODS}
+    out["queued_nearest_centre_mm"] = _stats([e[f"{method}_nearest_centre_mm"] for e in queued])
+    out["false_detections"] = {
+        "max_dist_mm": FALSE_DETECTION_MM, "of": len(queued),
+        "n": sum(e[f"{method}_nearest_centre_mm"] > FALSE_DETECTION_MM for e in queued),
+        "n_over_10mm": sum(e[f"{method}_nearest_centre_mm"] > 10.0 for e in queued),
+        "definition": f"queued detections whose {method} centre is more than max_dist_mm from every true apple centre",
+    }
+    rejected = [e for e in nearest if not e["queued"]]
+    out["rejected_estimates"] = {
+        "n": len(rejected), "of": len(nearest),
+        "within_10mm_of_a_true_apple": sum(e[f"{method}_nearest_centre_mm"] <= 10.0 for e in rejected),
+        "by_check": dict(Counter(str(e["rejected"]).split(":")[0].split()[-1] for e in rejected)),
+    }
     return out
 
 
@@ -277,6 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=("torch", "onnx"), default="torch", help="inference backend")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per frame (the median is kept)")
     p.add_argument("--robot-id", help="use a twin already running under this robot id instead of starting one")
+    p.add_argument("--no-plausibility", action="store_true",
+                   help="queue every fitted apple (no plausibility check; the behaviour before it existed)")
     return p
 
 
@@ -295,6 +325,12 @@ def _segmenter(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     return segment, {"segmentation": "model", "model": {"weights": str(seg.weights_path), "sha256": seg.sha256,
                                                          "device": args.device, "threads": args.threads,
                                                          "backend": args.backend}}
+
+
+def _config(args: argparse.Namespace) -> PerceptionConfig:
+    if args.no_plausibility:
+        return PerceptionConfig(plausibility=ap.PlausibilityConfig(enabled=False))
+    return PerceptionConfig()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -327,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
             finally:
                 watcher.undeclare()
         twin = Twin(session, ks)
-        cfg = PerceptionConfig()
+        cfg = _config(args)
         for seed in tqdm(seeds, desc="perception bench", unit="scene"):
             twin.reset(seed)
             truth = twin.ground_truth()
@@ -347,7 +383,8 @@ def main(argv: list[str] | None = None) -> int:
                     "loadavg_1m_start_end": [load_start, os.getloadavg()[0]]},
         "command": "pomona bench perception " + " ".join(argv if argv is not None else sys.argv[1:]),
         "config": {"apple_erosion_px": PerceptionConfig.apple_erosion_px, "voxel_m": PerceptionConfig.voxel_m,
-                   "baseline_shift_m": ap.BaselineConfig.shift_m}, **seg_meta,
+                   "baseline_shift_m": ap.BaselineConfig.shift_m, "method": _config(args).method,
+                   "plausibility": dataclasses.asdict(_config(args).plausibility)}, **seg_meta,
     }
     report = summarise(results, meta)
     (out_dir / "perception.json").write_text(json.dumps(report, indent=2))
@@ -361,6 +398,10 @@ def main(argv: list[str] | None = None) -> int:
     for m in ap.METHODS:
         print(f"{m:16s} centre error median {c[m]['median']} mm p90 {c[m]['p90']} mm; "
               f"radius error median {r[m]['median']} mm p90 {r[m]['p90']} mm")
+    fd, rj = report["false_detections"], report["rejected_estimates"]
+    print(f"queued {fd['of']} detections: {fd['n']} more than {fd['max_dist_mm']:.0f} mm from every true apple "
+          f"({fd['n_over_10mm']} over 10 mm); queued nearest-centre p90 {report['queued_nearest_centre_mm']['p90']} mm; "
+          f"rejected {rj['n']} of {rj['of']} estimates ({rj['within_10mm_of_a_true_apple']} within 10 mm of an apple)")
     print(f"wrote {out_dir / 'perception.json'}")
     return 0
 

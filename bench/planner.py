@@ -177,6 +177,10 @@ def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, 
                 rec["check_s"] = planner.check_time_s - c0
                 if segs:
                     rec["trajectory_s"] = float(sum(s.duration_s for s in segs))
+                    rec["segment_s"] = {s.label: float(s.duration_s) for s in segs}
+                    rec["segment_lower_bound_s"] = {
+                        s.label: float(timing.lower_bound_s(s.positions_rad[0], s.positions_rad[-1], req.speed_scale))
+                        for s in segs}
                     lb = sum(timing.lower_bound_s(s.positions_rad[0], s.positions_rad[-1], req.speed_scale)
                              for s in segs)
                     rec["lower_bound_s"] = float(lb)

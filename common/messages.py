@@ -275,6 +275,7 @@ class LabeledPointCloud(Message):
     xyz_m: np.ndarray = array_field("<f4", (None, 3))
     class_id: np.ndarray = array_field("|u1", (None,))  # PixelClass values
     instance_id: np.ndarray = array_field("<i4", (None,))  # apple instance, -1 for none
+    run_id: str = ""  # the harvest run of the scene update (SceneUpdateRequest.run_id): the planner's memory key
 
     def __post_init__(self) -> None:
         n = self.xyz_m.shape[0]
@@ -323,6 +324,7 @@ class LabelImage(Message):
 class SceneUpdateRequest(Message):
     SCHEMA = "SceneUpdateRequest"
     request_id: str = ""
+    run_id: str = ""  # one per harvest run; perception tags its clouds with it (a new one resets the planner's map)
 
 
 @register
@@ -410,6 +412,8 @@ class PlanningSceneSummary(Message):
     n_soft_voxels: int
     n_apples: int
     build_ms: float
+    n_updates: int = 0  # scene updates fused into this scene (1 with --scene-memory clear)
+    run_id: str = ""  # the harvest run those updates belong to
 
 
 # --------------------------------------------------------------------------- orchestrator

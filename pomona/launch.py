@@ -79,7 +79,10 @@ def station_flags(cfg: StackConfig) -> dict[str, tuple[str, ...]]:
     bx, by, bz = (f"{v:.6f}" for v in st.base_m)
     box = tuple(f"{v:.6f}" for v in st.box.centre_m)
     home = ",".join(f"{v:.6f}" for v in st.start_joints_rad)
-    return {"planner": ("--base-xyz", bx, by, bz, "--base-yaw", f"{st.base_yaw_rad:.6f}", "--box-xyz", *box),
+    plat = (*(f"{v:.6f}" for v in st.platform_centre_xy_m),)
+    half = (*(f"{v:.6f}" for v in st.platform_half_m),)
+    return {"planner": ("--base-xyz", bx, by, bz, "--base-yaw", f"{st.base_yaw_rad:.6f}", "--box-xyz", *box,
+                        "--platform-centre-xy", *plat, "--platform-half", *half),
             "orchestrator": ("--home-joints", home, "--base-xyz", f"{bx},{by},{bz}")}
 
 

@@ -31,6 +31,12 @@ from .scene import (
 )
 
 BASE_HEIGHT_M = 0.75
+# the collection box beside the robot (world +x, along the row), on a platform widened to carry it: the
+# move to the box and back is a quarter turn of joint_1 instead of a half turn behind the robot (the
+# planner's mean fastest drop from its pre-grasps, seeds 1000/1002/1003: 2.70 s here, 3.71 s behind)
+BOX_CENTRE_XY_M = (0.35, 0.0)
+PLATFORM_HALF_M = (0.42, 0.40)  # x from -0.32 to 0.52, y from -0.55 to 0.25
+PLATFORM_CENTRE_XY_M = (0.10, -0.15)
 # The fixed start pose (thesis section 5.4): the camera at base + (0, 0.40, 0.35) m in world,
 # looking along +y and 40 degrees up into the canopy, image x along world +x. Found by IK on
 # the twin's model with the largest margin to the joint limits (0.73 rad); see docs/SCENES.md.
@@ -272,5 +278,6 @@ def generate_scene(seed: int, *, n_apples: tuple[int, int] = N_APPLES, leaf_dens
                         lights=[Light(_v3([-6.0 * v for v in sun_dir]), sun_dir, (sun, sun * 0.97, sun * 0.9),
                                       (0.15, 0.15, 0.15), True, True)])
     station = Station(base_m=(0.0, 0.0, h), base_yaw_rad=math.pi / 2, start_joints_rad=START_JOINTS_RAD,
-                      box=CollectionBox(centre_m=(0.0, -0.36, h + 0.01)))
+                      platform_half_m=PLATFORM_HALF_M, platform_centre_xy_m=PLATFORM_CENTRE_XY_M,
+                      box=CollectionBox(centre_m=(*BOX_CENTRE_XY_M, h + 0.01)))
     return Scene(f"seed{seed}", seed, station, poles, wires, b.branches, b.leaves, apples, background, lighting)

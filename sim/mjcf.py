@@ -242,6 +242,27 @@ def build_xml(scene: Scene) -> tuple[str, dict[str, tuple[str, str, int]]]:
     return "\n".join(x.lines), x.tags
 
 
+def build_arm_xml(scene: Scene) -> str:
+    """The arm alone (same bodies, joints, geoms and sites as in :func:`build_xml`, no scene).
+
+    Its forward kinematics is bitwise the full model's for the robot bodies and geoms (same
+    compiled frames, same operations), at a fraction of the cost: the judge uses it to move the
+    robot between collision checks without recomputing thousands of static scene geoms, and its
+    collision pass (same excluded pairs) to bound the arm's distance to itself."""
+    x = _Xml()
+    x.add(f'<mujoco model="arm_{scene.scene_id}">')
+    x.add('<compiler angle="radian" autolimits="true"/>')
+    x.add("<worldbody>")
+    _robot_xml(x, scene)
+    x.add("</worldbody>")
+    x.add("<contact>")
+    for a, b in rd.DISABLED_COLLISION_PAIRS:
+        x.add(f'<exclude body1="{a}" body2="{b}"/>')
+    x.add("</contact>")
+    x.add("</mujoco>")
+    return "\n".join(x.lines)
+
+
 def build_model(scene: Scene) -> BuiltModel:
     xml, tags = build_xml(scene)
     model = mujoco.MjModel.from_xml_string(xml)

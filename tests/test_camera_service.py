@@ -114,6 +114,21 @@ def test_capture_returns_a_frame_taken_after_the_query(session, replay_camera, r
     assert any(np.array_equal(frame.depth, w.depth) for w in recorded[1])
 
 
+def test_a_capture_wakes_a_slow_stream_at_once(session, recorded):
+    # a 0.2 Hz stream (the period is 5 s): every capture must still be answered within its 2 s timeout,
+    # because a pending capture wakes the frame loop instead of waiting for the next published frame
+    cam = CameraProcess(session, "--driver", "replay", "--path", str(recorded[0]), "--rate", "0.2")
+    try:
+        time.sleep(0.5)  # let the loop publish its first frame and go to sleep
+        for _ in range(3):
+            sent = time.time_ns()
+            frame = query(session, cam.ks.camera_capture, CaptureRequest(timeout_s=2.0), RgbdFrame, 5.0)
+            assert frame.stamp_ns > sent
+    finally:
+        rc, out = cam.stop()
+    assert rc == 0, out
+
+
 def test_bad_capture_queries_get_error_replies_and_the_service_keeps_serving(session, replay_camera):
     ks = replay_camera.ks
     with pytest.raises(RemoteError, match="bad_request") as err:

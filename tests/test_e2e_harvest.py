@@ -7,6 +7,7 @@ talking only over zenoh on loopback.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -20,6 +21,7 @@ from pomona.common.messages import (
     FsmState,
     OrchestratorCommand,
     OrchestratorReply,
+    PlanningSceneSummary,
     SimGroundTruth,
     SimRequest,
 )
@@ -73,6 +75,12 @@ def test_whole_stack_harvests_a_seeded_scene_into_the_box(tmp_path):
         assert {a["true_apple_id"] for a in placed} == {a.apple_id for a in in_box}
         assert all(a["truth_source"] == "sim_ground_truth" for a in atts)
         assert all(a["motion_time_s"] > 0 and a["robot_time_s"] > 0 for a in placed)
+        # the planner's map is this run's (the orchestrator's run_id reached it through perception's
+        # clouds) and fuses every scene update of the run
+        run = json.loads(summary.read_text())
+        scene = fetch_latest(s, stack.ks.planner_scene, PlanningSceneSummary, 5.0)
+        assert scene is not None and run["run_id"] and scene.run_id == run["run_id"]
+        assert scene.n_updates == min(16, len(run["stats"]["scene_updates"])) >= 1
     finally:
         codes = stack.stop()
     assert all(c == 0 for n, c in codes.items()), f"unclean exits: {codes}"

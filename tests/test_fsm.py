@@ -49,7 +49,8 @@ class World:
     """A scripted environment answering the machine's commands (the test's stand-in for the services).
 
     ``trees`` is a list of scenes: each scene update returns the apples still on the tree.
-    ``plan_fail``/``grasp_fail``/``exec_fail`` map an apple_id to how many times that fails.
+    ``plan_fail``/``grasp_fail``/``exec_fail`` map an apple_id to how many times that fails; a plan
+    fails with ``plan_error`` (a transient error by default; ``plan_errors`` overrides it per apple).
     """
 
     apples: list[Apple]
@@ -57,6 +58,8 @@ class World:
     grasp_fail: dict[int, int] = field(default_factory=dict)
     exec_fail: dict[int, int] = field(default_factory=dict)
     scene_fail: int = 0
+    plan_error: str = "timeout"
+    plan_errors: dict[int, tuple[str, str]] = field(default_factory=dict)  # apple_id -> (error, message)
     visible: dict[int, set[int]] | None = None  # view -> apple ids seen from it (None: all, from every view)
     view: int = 0
     clock: float = 0.0
@@ -97,7 +100,8 @@ class World:
             aid = c.apple.apple_id
             if self.plan_fail.get(aid, 0) > 0:
                 self.plan_fail[aid] -= 1
-                return PlanDone(cid=c.cid, ok=False, error="no_ik", plan_time_s=0.02, t_s=t)
+                error, message = self.plan_errors.get(aid, (self.plan_error, ""))
+                return PlanDone(cid=c.cid, ok=False, error=error, message=message, plan_time_s=0.02, t_s=t)
             return PlanDone(cid=c.cid, ok=True, plan_time_s=0.02, t_s=t)
         if isinstance(c, Execute):
             self._last_exec = c
@@ -515,6 +519,127 @@ def test_skipped_apples_stay_skipped_from_other_views():
     m, _ = run(w, FsmConfig(n_views=2, max_failures_per_apple=2))
     assert [r.outcome for r in records(w)] == ["plan_failed", "skipped"]
     assert m.phase == Phase.DONE and [c.view for c in w.log if isinstance(c, PlanHome)] == [0, 0, 1]
+
+
+# --------------------------------------------------------------------------- permanent planner refusals
+
+
+@pytest.mark.parametrize("error,message,permanent", [
+    ("no_ik", "apple 18 is out of reach", True),
+    ("no_ik", "apple 3: no IK for any pre-grasp within 30 deg of the approach axis", True),
+    ("goal_in_collision", "apple 3: every pre-grasp/approach/retreat (4) collides", True),
+    ("start_in_collision", "start collides: [('forearm_link', 'hard_voxels')]", True),
+    ("start_in_collision", "start collides: [('joint', 'limit')]", True),
+    ("start_in_collision", "start collides: [('left_finger_box', 'apples')]", False),
+    ("start_in_collision", "start collides: [('attached_apple', 'apples')]", False),
+    ("timeout", "apple 14: out of time choosing an approach", False),
+    ("no_path", "", False),
+    ("validation_failed", "to_pregrasp: independent check hit ...", False),
+    ("invalid_request", "apple_id 5 is not in the planning scene", False),
+    ("unavailable", "query timed out", False),  # the runner's error for a failed or timed-out query
+])
+def test_which_planner_refusals_are_permanent(error, message, permanent):
+    assert fsm.plan_refusal_is_permanent(error, message) is permanent
+
+
+@pytest.mark.parametrize("error,message", [("no_ik", "apple 1 is out of reach"),
+                                           ("goal_in_collision", "apple 1: every pre-grasp collides"),
+                                           ("start_in_collision", "start collides: [('forearm_link', 'hard_voxels')]")])
+def test_a_permanent_refusal_skips_the_apple_at_once_in_one_record(error, message):
+    w = World([apple(1), apple(2, x=0.2)], plan_fail={1: 99}, plan_errors={1: (error, message)},
+              visible={0: {1, 2}, 1: {1, 2}})
+    m, _ = run(w, FsmConfig(max_failures_per_apple=3, n_views=2))
+    mine = [r for r in records(w) if r.apple.apple_id == 1]
+    assert [r.outcome for r in mine] == ["skipped"]
+    assert mine[0].message == f"plan_failed: {error}: {message}; skipped at once (permanent planner refusal)"
+    assert mine[0].retries == 0 and not mine[0].placed
+    # never planned again, from this scene update or the next view's
+    assert sum(isinstance(c, PlanApple) and c.apple.apple_id == 1 for c in w.log) == 1
+    assert m.phase == Phase.DONE and m.placed == 1 and m.attempts == 2
+
+
+@pytest.mark.parametrize("error", ["timeout", "no_path", "validation_failed", "unavailable"])
+def test_a_transient_plan_failure_keeps_the_bounded_retry(error):
+    w = World([apple(1)], plan_fail={1: 99}, plan_error=error)
+    run(w, FsmConfig(max_failures_per_apple=3))
+    assert [r.outcome for r in records(w)] == ["plan_failed", "plan_failed", "skipped"]
+    assert "skipped after 3 failed tries" in records(w)[-1].message
+
+
+def test_a_start_collision_with_an_apple_sphere_is_retried():
+    w = World([apple(1)], plan_fail={1: 1}, plan_errors={1: ("start_in_collision", "start collides: "
+                                                                  "[('left_finger_box', 'apples')]")})
+    m, _ = run(w, FsmConfig(max_failures_per_apple=2))
+    assert [r.outcome for r in records(w)] == ["plan_failed", "placed"] and m.placed == 1
+
+
+def test_permanent_refusals_can_be_retried_like_any_failure_by_config():
+    w = World([apple(1)], plan_fail={1: 99}, plan_error="no_ik")
+    run(w, FsmConfig(max_failures_per_apple=2, skip_permanent_refusals=False))
+    assert [r.outcome for r in records(w)] == ["plan_failed", "skipped"]
+    assert "skipped after 2 failed tries" in records(w)[-1].message
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 4), refused=st.sets(st.integers(0, 3), max_size=3),
+       flaky=st.dictionaries(st.integers(0, 3), st.integers(1, 4), max_size=3),
+       perceive=st.sampled_from(fsm.PERCEIVE_POLICIES), n_fail=st.integers(1, 3), n_views=st.integers(1, 3))
+def test_random_worlds_with_refusals_skip_them_once_and_retry_the_rest(n, refused, flaky, perceive, n_fail, n_views):
+    apples = [apple(i, x=0.1 * i, dist=0.3 + 0.07 * i) for i in range(n)]
+    w = World(apples, plan_fail={**flaky, **{i: 99 for i in refused}},
+              plan_errors={i: ("no_ik", f"apple {i} is out of reach") for i in refused})
+    m, _ = run(w, FsmConfig(perceive=perceive, max_failures_per_apple=n_fail, max_scene_updates=80, n_views=n_views))
+    assert m.phase == Phase.DONE
+    recs = records(w)
+    for a in apples:
+        mine = [r for r in recs if r.apple.apple_id == a.apple_id]
+        if a.apple_id in refused:
+            assert [r.outcome for r in mine] == ["skipped"] and "at once" in mine[0].message
+        else:
+            assert mine[-1].outcome in ("placed", "skipped") and len(mine) <= n_fail
+            assert mine[-1].placed or (len(mine) == n_fail and "after" in mine[-1].message)
+
+
+def test_survey_looks_from_every_view_before_the_first_pick_then_harvests_from_view_0():
+    w = World([apple(1), apple(2, x=0.2), apple(3, x=0.4)], visible={0: {1}, 1: set(), 2: {2, 3}})
+    m, _ = run(w, FsmConfig(n_views=3, survey=True))
+    assert m.phase == Phase.DONE and m.placed == 3 and m.surveyed
+    first_plan = next(i for i, c in enumerate(w.log) if isinstance(c, PlanApple))
+    before = w.log[:first_plan]
+    assert [c.view for c in before if isinstance(c, PlanHome)] == [0, 1, 2, 0]  # survey, then back to 0
+    updates = [i for i, c in enumerate(before) if isinstance(c, UpdateScene)]
+    first_fetch = next(i for i, c in enumerate(before) if isinstance(c, GetApplePose))
+    assert len(updates) == 4 and updates[-1] < first_fetch  # nothing is fetched before the survey is done
+    # then the normal visits: view 0 (pick 1, look again), view 1, view 2 (pick 2 and 3, look again)
+    assert [c.view for c in w.log[first_plan:] if isinstance(c, PlanHome)] == [0, 1, 2, 2]
+
+
+def test_survey_is_a_no_op_with_one_view():
+    w = World([apple(1)])
+    m, _ = run(w, FsmConfig(n_views=1, survey=True))
+    w2 = World([apple(1)])
+    m2, _ = run(w2, FsmConfig(n_views=1))
+    assert [c.name for c in w.log] == [c.name for c in w2.log] and m.placed == m2.placed == 1
+
+
+@settings(max_examples=30, deadline=None)
+@given(n=st.integers(0, 4), fails=st.lists(st.tuples(st.sampled_from(["plan", "grasp", "exec"]),
+                                                    st.integers(0, 3), st.integers(1, 5)), max_size=6),
+       perceive=st.sampled_from(fsm.PERCEIVE_POLICIES), n_views=st.integers(1, 4), scene_fail=st.integers(0, 2))
+def test_random_worlds_with_a_survey_terminate_and_place_every_apple_they_can(n, fails, perceive, n_views,
+                                                                              scene_fail):
+    apples = [apple(i, x=0.1 * i) for i in range(n)]
+    w = World(apples, scene_fail=scene_fail)
+    for kind, aid, k in fails:
+        getattr(w, f"{kind}_fail")[aid] = k
+    m, _ = run(w, FsmConfig(perceive=perceive, max_failures_per_apple=2, max_scene_updates=80, n_views=n_views,
+                            survey=True))
+    assert m.phase == Phase.DONE
+    recs = records(w)
+    assert len(recs) == m.attempts and m.placed == len(w.picked) == len(set(w.picked))
+    for a in apples:
+        mine = [r for r in recs if r.apple.apple_id == a.apple_id]
+        assert any(r.placed for r in mine) or (mine and mine[-1].outcome == "skipped")
 
 
 def test_bad_view_count():

@@ -134,3 +134,62 @@ def test_petiole_sits_on_top_of_the_apple():
     bottom, top = ap.petiole_segment_world(np.array([0.1, 0.5, 0.8]), 0.04, ap.PetioleConfig(length_m=0.03))
     np.testing.assert_allclose(bottom, [0.1, 0.5, 0.84])
     np.testing.assert_allclose(top, [0.1, 0.5, 0.87])
+
+
+# --------------------------------------------------------------------------- plausibility check
+
+
+def _fit(**kw):
+    base = dict(centre_m=np.array([0.0, 0.0, 0.5]), radius_m=0.04, n_points=1000, n_inliers=950, rms_m=0.001,
+                method=ap.ROBUST, radius_clamped=False)
+    base.update(kw)
+    return ap.SphereFit(**base)
+
+
+def test_plausible_fit_passes_and_each_check_names_itself():
+    cfg = ap.PlausibilityConfig()
+    assert ap.implausibility(_fit(), 0.8, cfg) is None
+    cases = {
+        "points": _fit(n_points=cfg.min_points - 1, n_inliers=cfg.min_points - 1),
+        "rms": _fit(rms_m=cfg.max_rms_m * 1.5),
+        "inliers": _fit(n_inliers=400),
+        "clamped": _fit(radius_clamped=True, radius_m=0.06),
+        "radius": _fit(method=ap.THESIS_BASELINE, radius_m=0.08, n_inliers=1000),
+    }
+    for check, fit in cases.items():
+        why = ap.implausibility(fit, 0.8, cfg)
+        assert why is not None and why.startswith(f"implausible {check}:"), (check, why)
+    why = ap.implausibility(_fit(), cfg.min_confidence / 2, cfg)
+    assert why is not None and why.startswith("implausible confidence:")
+    # 1000 points on a 20000-pixel mask: most of the mask has no depth
+    assert ap.implausibility(_fit(), 0.8, cfg, mask_px=1200) is None
+    why = ap.implausibility(_fit(), 0.8, cfg, mask_px=20000)
+    assert why is not None and why.startswith("implausible depth:")
+    # the baseline has no meaningful RMS / inliers: only the generic checks apply to it
+    assert ap.implausibility(_fit(method=ap.THESIS_BASELINE, rms_m=0.02, n_inliers=1000), 0.8, cfg) is None
+    # disabled: everything passes
+    off = ap.PlausibilityConfig(enabled=False)
+    assert all(ap.implausibility(f, 0.0, off) is None for f in cases.values())
+
+
+def test_plausibility_rejects_a_flat_patch_and_keeps_a_real_cap():
+    rng = np.random.default_rng(3)
+    cap = partial_sphere_cloud(rng, np.array([0.05, 0.0, 0.6]), 0.04, n=800, outlier_fraction=0.05)
+    flat = partial_sphere_cloud(rng, np.array([0.0, 0.0, 1.55]), 1.0, n=800, cap_deg=3, outlier_fraction=0.0)
+    ok, bad = ap.fit_sphere_robust(cap, rng=rng), ap.fit_sphere_robust(flat, rng=rng)
+    assert ap.implausibility(ok, 0.9 * ok.inlier_fraction) is None
+    why = ap.implausibility(bad, 0.9 * bad.inlier_fraction)
+    # a 1 m sphere's cap is no apple: its radius gets clamped, so few points lie on the fitted sphere
+    assert bad.radius_clamped
+    assert why is not None and why.split(":")[0] in ("implausible inliers", "implausible clamped", "implausible rms")
+
+
+def test_plausibility_config_is_validated():
+    with pytest.raises(ValueError, match="radius_range_m"):
+        ap.PlausibilityConfig(radius_range_m=(0.05, 0.03))
+    with pytest.raises(ValueError, match="min_confidence"):
+        ap.PlausibilityConfig(min_confidence=1.5)
+    with pytest.raises(ValueError, match="min_depth_fraction"):
+        ap.PlausibilityConfig(min_depth_fraction=-0.1)
+    with pytest.raises(ValueError, match="max_rms_m"):
+        ap.PlausibilityConfig(max_rms_m=0.0)

@@ -118,3 +118,26 @@ def test_bad_frames_raise_with_the_reason():
     bad_intr = dataclasses.replace(frame.intrinsics, fx=float("nan"))
     with pytest.raises(BadFrameError, match="finite"):
         run_scene_update(_replace(frame, intrinsics=bad_intr), seg)
+
+
+def test_implausible_apples_stay_out_of_the_queue():
+    frame, seg, _ = _scene()
+    cls, inst = seg.class_map.copy(), seg.instance_map.copy()
+    # a patch of the wall (flat, 1.6 m away) taken for apple 3; apple 1 gets a low model score
+    patch = np.zeros(cls.shape, bool)
+    patch[400:460, 540:600] = True
+    assert not np.any(inst[patch] >= 0)
+    cls[patch], inst[patch] = PixelClass.APPLE, 3
+    scores = {0: 0.9, 1: 0.05, 2: 0.9, 3: 0.9}
+    seg2 = Segmentation(cls, inst, instance_scores=scores)
+    out = run_scene_update(frame, seg2, PerceptionConfig(apple_erosion_px=3))
+    assert sorted(d.apple_id for d in out.detections) == [0, 2]
+    assert out.skipped_apples[1].startswith("implausible confidence:")
+    assert out.skipped_apples[3].startswith("implausible")
+    rejected = {e.instance_id: e.rejected for e in out.estimates}
+    assert rejected[0] is None and rejected[2] is None and rejected[1] and rejected[3]
+    # without the check every fitted apple is queued, as before
+    off = PerceptionConfig(apple_erosion_px=3, plausibility=ap.PlausibilityConfig(enabled=False))
+    out_off = run_scene_update(frame, seg2, off)
+    assert sorted(d.apple_id for d in out_off.detections) == [0, 1, 2, 3]
+    assert all(e.rejected is None for e in out_off.estimates)

@@ -2,10 +2,13 @@
 
     pomona camera --driver sim|realsense|replay [--rate HZ] [--path P] [--robot-id ID]
 
-* publishes :class:`RgbdFrame` on ``ks.camera_frame`` at ``--rate`` Hz (default 30; 0 = as
-  fast as the driver delivers). ``sim`` renders one frame per period (back to back when the
-  twin renders slower than the rate); ``realsense`` reads every device frame and publishes
-  up to the rate; ``replay`` is paced by the rate.
+* publishes :class:`RgbdFrame` on ``ks.camera_frame`` at ``--rate`` Hz (default 30, and 1 for
+  ``sim``; 0 = as fast as the driver delivers). ``sim`` renders one frame per period (back to
+  back when the twin renders slower than the rate): the twin renders in software (~0.5 s a
+  frame on a CPU), so streaming it at 30 Hz would keep a core and the twin's world thread busy
+  and slow every judged motion; ``realsense`` reads every device frame and publishes up to the
+  rate; ``replay`` is paced by the rate. Between published frames the loop sleeps, but a
+  capture query wakes it at once.
 * answers ``ks.camera_capture`` (``CaptureRequest`` -> ``RgbdFrame``) with a *fresh* frame:
   its ``stamp_ns`` is later than both the query's arrival and ``not_before_ns``. The reply
   comes from the frame loop (never from zenoh's callback thread), JPEG/PNG-compressed when
@@ -47,6 +50,8 @@ log = logging.getLogger("pomona.camera")
 SERVICE = "camera"
 RETRY_AFTER_S = 0.2  # after a failed read
 WARN_EVERY_S = 10.0
+DEFAULT_RATE_HZ = 30.0  # publish rate of a real or replayed camera
+SIM_DEFAULT_RATE_HZ = 1.0  # the twin renders in software: stream it slowly, captures are rendered on demand
 
 
 class CameraService:
@@ -69,6 +74,7 @@ class CameraService:
         self.stopped = threading.Event()
         self._on_stopped = on_stopped
         self._book: CaptureBook[zenoh.Query] = CaptureBook()
+        self._wake = threading.Event()  # set when a capture arrives: read at once, not at the next period
         self._pub: TypedPublisher[RgbdFrame] | None = None
         self._queryable: Any = None
         self._thread: threading.Thread | None = None
@@ -103,6 +109,7 @@ class CameraService:
                 self._error(q, "unavailable", f"camera ({self.driver.name}) is not producing frames")
                 return
             self._book.add(q, req, arrival)
+            self._wake.set()
         except (MessageError, CaptureRequestError) as exc:
             self._error(q, "bad_request", str(exc))
 
@@ -134,8 +141,13 @@ class CameraService:
         try:
             while not self.stopped.is_set():
                 if not self.driver.paced_by_source and self.period_s:
+                    # between published frames the loop sleeps, but a pending capture is read at once
+                    # (a slow source such as the twin's software renderer then renders only what is needed)
                     wait = next_due - time.monotonic()
-                    if wait > 0 and self.stopped.wait(wait):
+                    if wait > 0 and not len(self._book):
+                        self._wake.wait(wait)
+                    self._wake.clear()
+                    if self.stopped.is_set():
                         break
                 try:
                     frame = self.driver.read(self.read_timeout_s)
@@ -166,6 +178,7 @@ class CameraService:
 
     def close(self) -> None:
         self.stopped.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=self.read_timeout_s + 1.0)  # a daemon: cannot keep the process alive
         if self._expiry is not None:
@@ -187,7 +200,9 @@ class CameraService:
 def build_parser() -> argparse.ArgumentParser:
     p = service_parser(SERVICE, __doc__.split("\n\n")[0])
     p.add_argument("--driver", choices=DRIVER_NAMES, default="sim")
-    p.add_argument("--rate", type=float, default=30.0, help="publish rate in Hz (0 = as fast as frames come)")
+    p.add_argument("--rate", type=float, default=None,
+                   help=f"publish rate in Hz (0 = as fast as frames come; default {SIM_DEFAULT_RATE_HZ:g} for sim, "
+                   f"{DEFAULT_RATE_HZ:g} otherwise)")
     p.add_argument("--path", help="replay: a folder from `pomona record`, or a RealSense .bag/.db3 file; "
                    "realsense: a .bag/.db3 recording to open as the device (the device code path, offline)")
     p.add_argument("--once", action="store_true", help="replay: stop at the end instead of looping")
@@ -228,7 +243,8 @@ def make_driver(args: argparse.Namespace, session: zenoh.Session, ks: KeySpace) 
 def build(ctx: ServiceContext) -> list[Any]:
     args = ctx.args
     driver, extras = make_driver(args, ctx.session, ctx.ks)
-    service = CameraService(ctx.session, ctx.ks, driver, rate_hz=args.rate, compress=args.compress,
+    rate_hz = args.rate if args.rate is not None else (SIM_DEFAULT_RATE_HZ if args.driver == "sim" else DEFAULT_RATE_HZ)
+    service = CameraService(ctx.session, ctx.ks, driver, rate_hz=rate_hz, compress=args.compress,
                             on_stopped=ctx.stop)
     try:
         service.start()

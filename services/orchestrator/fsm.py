@@ -17,12 +17,18 @@ lost service or a stop) can never drive the machine.
 Attempts: one try of one apple runs from its selection in GET_APPLE_POSE until it is placed or
 fails. Each try ends in one :class:`RecordAttempt` command. A failed apple stays eligible until
 it has failed ``max_failures_per_apple`` times; that last try is recorded with outcome
-``skipped`` and the apple is never tried again. Apple ids are not stable across scene updates
+``skipped`` and the apple is never tried again. A permanent planner refusal (see
+:func:`plan_refusal_is_permanent`: no IK / out of reach, goal in collision, a start collision with
+no apple in it) skips the apple at once, in one record, when ``skip_permanent_refusals`` is set;
+transient failures (timeout, no path, validation, an unreachable planner) keep the bounded retry. Apple ids are not stable across scene updates
 (a model numbers instances per frame), so failures and skips are remembered by position.
 
 Views: with ``n_views > 1`` the machine moves on to the next observation pose (HOME with
 ``PlanHome.view``) when a fresh scene update from the current one leaves nothing to pick, and is
-DONE when that happens at the last view.
+DONE when that happens at the last view. With ``survey`` the machine first looks from every view
+(a scene update at each, nothing picked) and then goes back to view 0 and harvests as above: a
+planner that fuses the updates of a run (``--scene-memory accumulate``) then plans even the first
+picks in the map of all views.
 """
 
 from __future__ import annotations
@@ -68,9 +74,11 @@ class FsmConfig:
     perceive: str = "batch"
     order: str = "nearest"
     max_failures_per_apple: int = 2
+    skip_permanent_refusals: bool = True  # a permanent planner refusal skips the apple at its first try
     max_step_retries: int = 2  # a non-apple step (scene update, gripper, home) is retried this often
     max_scene_updates: int = 60
     n_views: int = 1  # observation poses: view 0 is the start pose; the runner knows their joints
+    survey: bool = False  # look from every view before the first pick (for a planner that fuses views)
     match_tolerance_m: float = 0.03  # a detection within this of a remembered apple is that apple
     grasp_squeeze_m: float = 0.02  # close to (estimated diameter - squeeze): the twin grasps when below the true one
     base_position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # base_link origin in world
@@ -143,6 +151,7 @@ class Machine:
     t_fetch_s: float = 0.0  # when GET_APPLE_POSE started fetching
     recover_retreat: bool = False
     view: int = 0  # the observation pose HOME goes to
+    surveyed: bool = False  # the survey of every view is done (or not asked for)
 
 
 # --------------------------------------------------------------------------- events
@@ -364,6 +373,21 @@ def is_skipped(m: Machine, apple: Apple) -> bool:
     return any(_dist(c, apple.centre_world_m) <= m.config.match_tolerance_m for c in m.skipped)
 
 
+PERMANENT_PLAN_ERRORS: frozenset[str] = frozenset({"no_ik", "goal_in_collision"})
+
+
+def plan_refusal_is_permanent(error: str, message: str = "") -> bool:
+    """True when the planner's refusal of an apple would repeat on every try from this scene: no IK
+    (out of reach, no pre-grasp), the goal in collision, or a start in collision that names no apple
+    (the arm against a branch, the platform or its joint limits; a start touching an apple sphere
+    changes as apples are picked and re-estimated). Timeouts, ``no_path``, ``validation_failed``,
+    ``invalid_request`` (e.g. a scene that has just changed) and an unreachable or busy planner
+    (``unavailable``) are transient."""
+    if error in PERMANENT_PLAN_ERRORS:
+        return True
+    return error == "start_in_collision" and "apple" not in message
+
+
 def grasp_width_m(apple: Apple, config: FsmConfig) -> float:
     return max(0.0, 2.0 * apple.radius_m - config.grasp_squeeze_m)
 
@@ -472,14 +496,20 @@ def _record(m: Machine, outcome: str, t_s: float, message: str = "") -> tuple[Ma
     return replace(m, draft=None, current=None), rec
 
 
-def _fail_try(m: Machine, outcome: str, t_s: float, message: str, *, recover: bool, retreat: bool = False) -> Step:
-    """End the try as failed; skip the apple after ``max_failures_per_apple`` failures."""
+def _fail_try(m: Machine, outcome: str, t_s: float, message: str, *, recover: bool, retreat: bool = False,
+              permanent: bool = False) -> Step:
+    """End the try as failed; skip the apple after ``max_failures_per_apple`` failures, or at once
+    when the failure is ``permanent``."""
     apple = m.current
     assert apple is not None  # only called during a try
     n = failure_count(m, apple) + 1
     others = tuple((c, k) for c, k in m.failures if _dist(c, apple.centre_world_m) > m.config.match_tolerance_m)
     m = replace(m, failures=(*others, (apple.centre_world_m, n)))
-    if n >= m.config.max_failures_per_apple:
+    if permanent:
+        m = replace(m, skipped=(*m.skipped, apple.centre_world_m))
+        message = f"{outcome}: {message}; skipped at once (permanent planner refusal)"
+        outcome = "skipped"
+    elif n >= m.config.max_failures_per_apple:
         m = replace(m, skipped=(*m.skipped, apple.centre_world_m))
         message = f"{outcome}: {message}; skipped after {n} failed tries"
         outcome = "skipped"
@@ -559,6 +589,10 @@ def step(m: Machine, e: Event) -> Step:
         if not e.ok:
             return _retry(m, t, e.message)
         m = replace(m, scene_update_ms=e.update_ms)
+        if m.config.survey and not m.surveyed and m.config.n_views > 1:
+            if m.view + 1 < m.config.n_views:  # survey: on to the next view, nothing picked yet
+                return enter(replace(m, view=m.view + 1, detail=f"survey: view {m.view + 1}"), Phase.HOME, t)
+            return enter(replace(m, surveyed=True, view=0, detail="survey done: back to view 0"), Phase.HOME, t)
         return enter(m, Phase.GET_APPLE_POSE, t)
     if key == (Phase.GET_APPLE_POSE, "fetch") and isinstance(e, AppleReceived):
         if not e.ok:
@@ -572,7 +606,9 @@ def step(m: Machine, e: Event) -> Step:
     if key == (Phase.PLAN_AND_EXECUTE, "plan") and isinstance(e, PlanDone):
         m = _add(m, plan_time_s=(m.draft.plan_time_s if m.draft else 0.0) + e.plan_time_s)
         if not e.ok:
-            return _fail_try(m, "plan_failed", t, ": ".join(x for x in (e.error, e.message) if x), recover=False)
+            permanent = m.config.skip_permanent_refusals and plan_refusal_is_permanent(e.error, e.message)
+            return _fail_try(m, "plan_failed", t, ": ".join(x for x in (e.error, e.message) if x), recover=False,
+                             permanent=permanent)
         return _issue(m, Phase.PLAN_AND_EXECUTE, "execute", lambda c: Execute(c, "apple", "before_grasp"))
     if isinstance(e, ExecuteDone) and m.draft is not None:
         d = m.draft

@@ -16,6 +16,7 @@ import logging
 import queue
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -69,6 +70,7 @@ from .records import AttemptLog, build_attempt, judge
 log = logging.getLogger("pomona.orchestrator")
 
 REQUIRED_SERVICES: tuple[str, ...] = ("camera", "perception", "planner", "arm")
+NO_HELD_APPLE_RADIUS_M = 0.001  # the planner reads a held radius of 0 as "the named apple's radius"
 
 
 @dataclass(frozen=True)
@@ -101,6 +103,7 @@ class RunnerConfig:
     heartbeat_period_s: float = 0.1
     heartbeat_timeout_s: float = 2.0
     autostart: bool = True
+    run_id: str = ""  # names this harvest run on every scene update (the planner's map is per run); "" = new one
 
 
 @dataclass
@@ -147,6 +150,9 @@ class Runner:
         self._contacts: list[Contact] = []
         self._truth_at_scene: SimGroundTruth | None = None
         self._held_radius_m = 0.0
+        # the apple of the last try since the scene update: the planner leaves it (and the apples touching it)
+        # out of the obstacles for the moves after the try, as it did for the try (it is held, placed or dropped)
+        self._tried_apple_id: int | None = None
         self._hb_rid: str | None = None
         self._hb_lock = threading.Lock()
         self._closing = threading.Event()
@@ -156,6 +162,7 @@ class Runner:
         self._last_key: tuple[str, str] = ("", "")
         self._t0 = time.monotonic()
         self.stats = RunStats()
+        self.run_id = self.cfg.run_id or f"{ks.robot_id}-{uuid.uuid4().hex[:12]}"
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -329,17 +336,25 @@ class Runner:
             if float(np.max(np.abs(start - goal))) < 1e-3:
                 self._plans["home"] = []
                 return fsm.PlanDone(cid=c.cid, ok=True, message="already there", t_s=time.monotonic())
+            # after a try the arm may end next to its apple's neighbours (soft for that try) with nothing
+            # held: name the apple, with a held sphere of 1 mm (0 would mean "the apple's radius")
+            after_try = {} if self._tried_apple_id is None else {
+                "apple_id": self._tried_apple_id, "options": {"held_apple_radius_m": NO_HELD_APPLE_RADIUS_M}}
             return self._plan(c, "home", PlanRequest(self._rid(c), start, target_kind="joints", joints_rad=goal,
                                                      planner=self.cfg.planner, timeout_s=self.cfg.plan_timeout_s,
-                                                     speed_scale=self.cfg.speed_scale))
+                                                     speed_scale=self.cfg.speed_scale, **after_try))
         if isinstance(c, fsm.PlanApple):
             self._held_radius_m = c.apple.radius_m
+            self._tried_apple_id = c.apple.apple_id
             return self._plan(c, "apple", PlanRequest(self._rid(c), self._current_joints(), target_kind="apple",
                                                       apple_id=c.apple.apple_id, planner=self.cfg.planner,
                                                       timeout_s=self.cfg.plan_timeout_s,
                                                       speed_scale=self.cfg.speed_scale))
         if isinstance(c, fsm.PlanBox):
+            # apple_id names the held apple: the planner leaves its sphere (still in the scene, where it
+            # hung) out, else the held apple and the fingers "collide" with the apple they hold
             return self._plan(c, "box", PlanRequest(self._rid(c), self._current_joints(), target_kind="box",
+                                                    apple_id=self._tried_apple_id,
                                                     planner=self.cfg.planner, timeout_s=self.cfg.plan_timeout_s,
                                                     speed_scale=self.cfg.speed_scale,
                                                     options={"held_apple_radius_m": self._held_radius_m}))
@@ -347,12 +362,13 @@ class Runner:
             return self._execute(c)
         if isinstance(c, fsm.UpdateScene):
             t0 = time.perf_counter()
-            rep = query(self.session, self.ks.perception_update_scene, SceneUpdateRequest(self._rid(c)),
-                        SceneUpdateSummary, to.scene_s)
+            rep = query(self.session, self.ks.perception_update_scene,
+                        SceneUpdateRequest(self._rid(c), run_id=self.run_id), SceneUpdateSummary, to.scene_s)
             wall_ms = (time.perf_counter() - t0) * 1e3
             timings = rep.timings_ms or {}
             update_ms = timings.get("total_excl_capture", timings.get("total", wall_ms))
             self._joints = None  # re-read after anything that may have moved
+            self._tried_apple_id = None  # apple ids are per scene update
             if rep.success and "planner" in self.cfg.required and not self._planner_has(rep.stamp_ns):
                 return fsm.SceneUpdated(cid=c.cid, ok=False, t_s=time.monotonic(),
                                         message=f"the planner published no scene of this update within "

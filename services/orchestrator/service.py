@@ -32,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="batch: pick every queued apple per scene update (the thesis); every_pick: re-perceive")
     p.add_argument("--order", choices=fsm.ORDER_POLICIES, default="nearest")
     p.add_argument("--max-failures", type=int, default=2, help="failed tries before an apple is skipped")
+    p.add_argument("--retry-refusals", action="store_true",
+                   help="retry permanent planner refusals (no_ik, goal_in_collision, ...) like any failure, "
+                   "--max-failures times (the earlier rule); default: skip such an apple at once")
     p.add_argument("--max-step-retries", type=int, default=2)
     p.add_argument("--max-scene-updates", type=int, default=40)
     p.add_argument("--records", default=None, help="JSONL file of harvest attempts")
@@ -43,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
                    f"{len(DEFAULT_VIEW_OFFSETS_RAD)} built in")
     p.add_argument("--view-offsets", default=None,
                    help="explicit observation poses as joint offsets from the start pose: 'a,b,c,d,e,f;...' (rad)")
+    p.add_argument("--survey", action="store_true",
+                   help="look from every view before the first pick, then harvest from view 0 (with the planner's "
+                   "--scene-memory accumulate the first picks are planned in the map of all views)")
     p.add_argument("--speed-scale", type=float, default=0.8)
     p.add_argument("--planner", default="RRTConnect")
     p.add_argument("--plan-timeout-s", type=float, default=2.0)
@@ -94,6 +100,7 @@ def config_from_args(args: argparse.Namespace) -> RunnerConfig:
             raise SystemExit(f"--views must be in 1..{len(DEFAULT_VIEW_OFFSETS_RAD)}, got {args.views}")
         views = DEFAULT_VIEW_OFFSETS_RAD[:args.views]
     fcfg = fsm.FsmConfig(n_views=len(views), perceive=args.perceive, order=args.order, max_failures_per_apple=args.max_failures,
+                         skip_permanent_refusals=not args.retry_refusals, survey=args.survey,
                          max_step_retries=args.max_step_retries, max_scene_updates=args.max_scene_updates,
                          base_position_m=(base[0], base[1], base[2]))
     return RunnerConfig(fsm=fcfg, timeouts=Timeouts(scene_s=args.scene_timeout_s), records_path=args.records,
@@ -132,7 +139,8 @@ def summarize(runner: Runner) -> dict:
     atts = runner.attempts
     placed = [a for a in atts if a.placed]
     motion = [a.motion_time_s for a in placed]
-    return {"final_state": runner.machine.phase.value, "detail": runner.machine.detail, "attempts": len(atts),
+    return {"final_state": runner.machine.phase.value, "detail": runner.machine.detail, "run_id": runner.run_id,
+            "attempts": len(atts),
             "placed": len(placed), "skipped": sum(a.outcome == "skipped" for a in atts),
             "hard_collisions": sum(a.hard_contacts > 0 for a in atts),
             "mean_motion_time_s": sum(motion) / len(motion) if motion else None,

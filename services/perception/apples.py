@@ -237,6 +237,90 @@ def shift_point(point: np.ndarray, unit_direction: np.ndarray, shift_m: float) -
     return np.asarray(point, dtype=np.float64) + shift_m * np.asarray(unit_direction, dtype=np.float64)
 
 
+# --------------------------------------------------------------------------- plausibility
+
+@dataclass(frozen=True)
+class PlausibilityConfig:
+    """Which fitted apples may enter the queue; the others are skipped with the reason.
+
+    A detection that matches no real apple (a leaf or a branch knot taken for an apple, a
+    fragment, two apples merged into one mask) makes the planner plan towards nothing, so it is
+    rejected before it is queued when
+
+    * fewer than ``min_points`` valid-depth points support it, or they cover less than
+      ``min_depth_fraction`` of its (eroded) mask: most of the mask has no depth (an apple
+      nearer than the D435's minimum range), so the few points there belong to something else;
+    * (robust fit) the RMS point-to-sphere residual over the inliers exceeds ``max_rms_m``,
+      or less than ``min_inlier_fraction`` of the points lie on the sphere;
+    * (robust fit) the radius had to be clamped into the plausible range, i.e. the points
+      do not look like an apple of 25-60 mm (``reject_clamped_radius``);
+    * the radius lies outside ``radius_range_m`` (any method);
+    * the detection's confidence (segmentation score x inlier fraction) is below
+      ``min_confidence``.
+
+    ``enabled=False`` queues every fitted apple (the behaviour before this filter).
+
+    Defaults chosen 2026-12-13 on the model's estimates of twin validation seeds 10120-10149 (100
+    estimates; not training or held-out seeds): of the 22 estimates more than 10 mm from every
+    true apple centre, a clamped radius, fewer than 150 points, confidence < 0.2 or < 50 %
+    inliers rejected 21, and none of the 57 within 2 mm of a true centre (5 of those at 2-5 mm).
+    ``min_depth_fraction``: the true apples there had valid depth on >= 35 % of their eroded mask;
+    an apple too near for depth had 1.5 % (its 387 points were another apple's).
+    ``max_rms_m`` (4 mm, 1.5x the D435's depth RMS at 1 m) did not trigger there; it is a bound
+    for noisier depth.
+    """
+
+    enabled: bool = True
+    min_points: int = 150
+    min_depth_fraction: float = 0.2
+    max_rms_m: float = 0.004
+    min_inlier_fraction: float = 0.5
+    reject_clamped_radius: bool = True
+    radius_range_m: tuple[float, float] = (0.025, 0.06)
+    min_confidence: float = 0.2
+
+    def __post_init__(self) -> None:
+        lo, hi = self.radius_range_m
+        if not 0 < lo < hi:
+            raise ValueError(f"radius_range_m must be 0 < lo < hi, got {self.radius_range_m}")
+        if self.min_points < 1 or self.max_rms_m <= 0:
+            raise ValueError(f"min_points must be >= 1 and max_rms_m > 0, got {self.min_points}, {self.max_rms_m}")
+        fractions = (self.min_inlier_fraction, self.min_confidence, self.min_depth_fraction)
+        if not all(0.0 <= f <= 1.0 for f in fractions):
+            raise ValueError(f"min_inlier_fraction, min_confidence and min_depth_fraction must be in [0, 1], got "
+                             f"{fractions}")
+
+
+def implausibility(fit: SphereFit, confidence: float, cfg: PlausibilityConfig = PlausibilityConfig(),
+                   mask_px: int | None = None) -> str | None:
+    """Why ``fit`` (with its detection ``confidence``, from a mask of ``mask_px`` pixels) must not
+    be queued, or None if it may.
+
+    The reason reads ``"implausible <check>: <detail>"``, ``<check>`` one of points, depth, rms,
+    inliers, clamped, radius, confidence (the first check that failed).
+    """
+    if not cfg.enabled:
+        return None
+    if fit.n_points < cfg.min_points:
+        return f"implausible points: {fit.n_points} points, need {cfg.min_points}"
+    if mask_px is not None and mask_px > 0 and fit.n_points < cfg.min_depth_fraction * mask_px:
+        return (f"implausible depth: {fit.n_points} valid-depth points on a {mask_px}-pixel mask "
+                f"(< {100 * cfg.min_depth_fraction:.0f} %)")
+    if fit.method == ROBUST:
+        if fit.rms_m > cfg.max_rms_m:
+            return f"implausible rms: sphere-fit RMS {1e3 * fit.rms_m:.1f} mm > {1e3 * cfg.max_rms_m:.1f} mm"
+        if fit.inlier_fraction < cfg.min_inlier_fraction:
+            return f"implausible inliers: {100 * fit.inlier_fraction:.0f} % inliers < {100 * cfg.min_inlier_fraction:.0f} %"
+        if cfg.reject_clamped_radius and fit.radius_clamped:
+            return f"implausible clamped: radius clamped to {1e3 * fit.radius_m:.1f} mm (points are not an apple-sized sphere)"
+    lo, hi = cfg.radius_range_m
+    if not lo <= fit.radius_m <= hi:
+        return f"implausible radius: radius {1e3 * fit.radius_m:.1f} mm outside [{1e3 * lo:.0f}, {1e3 * hi:.0f}] mm"
+    if confidence < cfg.min_confidence:
+        return f"implausible confidence: confidence {confidence:.2f} < {cfg.min_confidence:.2f}"
+    return None
+
+
 # --------------------------------------------------------------------------- orientation
 
 # (x, y, z, w): the thesis's [0, 0, 1, 0] and [sqrt2/2, 0, 0, sqrt2/2] are written (w, x, y, z)

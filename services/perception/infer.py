@@ -6,14 +6,16 @@ Post-processing (pure functions below, shared by the torch and ONNX backends):
    its probability reaches ``thresholds[c]`` (thesis defaults: apple 0.5, branch 0.33,
    metal_wire 0.1, background 0.1); every other pixel is LEAVES ("leaves/other").
 2. Apple instances (Panoptic-DeepLab grouping): peaks of the 1/4-resolution centre heatmap
-   (3x3-cell max-pool NMS over a ``nms_kernel`` window, score >= ``centre_threshold``, at most
+   (max-pool NMS over a window of ``nms_kernel`` x ``nms_kernel`` cells, score >= ``centre_threshold``, at most
    ``max_instances``); every APPLE pixel votes for the centre ``pixel + offset`` and joins the
    nearest peak, so two touching apples with two centres separate. Instances smaller than
    ``min_instance_px`` are dropped from ``instance_map`` (their pixels stay APPLE). If the
    heatmap has no peak at all, connected components of the apple mask are the instances; apple
    pixels whose vote lands farther than ``max_vote_dist_px`` from every peak (a missed centre)
    form instances of their own, one per connected component.
-   An instance's score is its centre score times its mean pixel confidence.
+   An instance's score is ``centre_score ** 0.5 * mean pixel confidence * min(1, area / 10000 px) ** 0.15``
+   (:meth:`GroupingParams.instance_score`; a component without a centre gets ``leftover_score`` = 0.5 in
+   place of the centre term), so small, uncertain blobs rank below whole apples.
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as nnf
 from pomona.common.messages import PixelClass
 from pomona.services.perception.model import (
     OFFSET_SCALE_PX,
@@ -66,11 +67,37 @@ class SegmentationResult:
 
 @dataclass(frozen=True)
 class GroupingParams:
-    centre_threshold: float = 0.1
-    nms_kernel: int = 7  # cells at 1/4 resolution
+    """How apple instances are formed (see the module docstring).
+
+    Defaults tuned 2026-12-13 for apple instance AP50 on twin validation seeds 10120-10149 (60
+    frames; neither training nor held-out seeds) with the shipped weights; before that they were
+    centre_threshold 0.1, nms_kernel 7, max_vote_dist_px 64 and score = centre score x mean
+    confidence (AP50 0.457 there, 0.556 with these).
+    """
+
+    centre_threshold: float = 0.2
+    nms_kernel: int = 13  # cells at 1/4 resolution (52 px: one peak per apple of the usual 30-60 px radius)
     max_instances: int = 64
     min_instance_px: int = 30
-    max_vote_dist_px: float = 64.0  # a vote farther than this from every centre joins no centre
+    max_vote_dist_px: float = 32.0  # a vote farther than this from every centre joins no centre
+    # instance score = centre_score ** centre_score_power * mean pixel confidence
+    #                  * min(1, area_px / area_score_px) ** area_score_power
+    centre_score_power: float = 0.5
+    area_score_px: float = 10000.0
+    area_score_power: float = 0.15
+    leftover_score: float = 0.5  # replaces centre_score ** centre_score_power for a component without a centre
+
+    def __post_init__(self) -> None:
+        if self.nms_kernel < 1 or self.nms_kernel % 2 == 0:
+            raise ValueError(f"nms_kernel must be a positive odd number of cells, got {self.nms_kernel}")
+        if self.area_score_px <= 0 or min(self.centre_score_power, self.area_score_power) < 0:
+            raise ValueError("area_score_px must be > 0 and the score powers >= 0")
+
+    def instance_score(self, centre_score: float | None, mean_confidence: float, area_px: int) -> float:
+        """The score of an instance; ``centre_score`` None for a component without a centre peak."""
+        area = min(1.0, area_px / self.area_score_px) ** self.area_score_power
+        centre = self.leftover_score if centre_score is None else float(centre_score) ** self.centre_score_power
+        return centre * float(mean_confidence) * area
 
 
 class InferenceError(ValueError):
@@ -141,24 +168,31 @@ def semantic_from_logits(logits: torch.Tensor, thresholds: np.ndarray) -> tuple[
     """
     logits = logits.float()
     lmax, cls = logits.max(dim=0)
-    conf = torch.exp(logits - lmax).sum(dim=0).reciprocal_()
+    e = torch.sub(logits, lmax)  # one temporary, exponentiated in place
+    conf = e.exp_().sum(dim=0).reciprocal_()
     thr = torch.from_numpy(thresholds)[cls]
-    cls = torch.where(conf >= thr, cls, torch.zeros_like(cls))
+    cls = cls.masked_fill_(conf < thr, 0)
     return cls.to(torch.uint8), conf
 
 
 def find_centres(heat_logits: torch.Tensor, params: GroupingParams) -> tuple[torch.Tensor, torch.Tensor]:
-    """(1, h, w) heatmap logits -> (K, 2) peak cells (y, x) and (K,) scores."""
-    heat = torch.sigmoid(heat_logits.float())[None]
+    """(1, h, w) heatmap logits -> (K, 2) peak cells (y, x) and (K,) scores.
+
+    A peak is a cell whose sigmoid score is the maximum of its ``nms_kernel`` x ``nms_kernel``
+    window (cells beyond the border do not count) and at least ``centre_threshold``. The window
+    maximum is a grey dilation (OpenCV's, separable), the same as a stride-1 max-pool with
+    ``-inf`` padding at a fraction of its cost for large windows.
+    """
+    heat = torch.sigmoid(heat_logits.detach().float()[0]).cpu().numpy()
     k = params.nms_kernel
-    pooled = nnf.max_pool2d(heat, k, stride=1, padding=k // 2)
+    pooled = cv2.dilate(heat, np.ones((k, k), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=-np.inf)
     keep = (heat == pooled) & (heat >= params.centre_threshold)
+    idx = np.argwhere(keep)
     scores = heat[keep]
-    idx = torch.nonzero(keep[0, 0])
-    if scores.numel() > params.max_instances:
-        top = torch.topk(scores, params.max_instances).indices
+    if scores.size > params.max_instances:
+        top = torch.topk(torch.from_numpy(scores), params.max_instances).indices.numpy()
         scores, idx = scores[top], idx[top]
-    return idx, scores
+    return torch.from_numpy(idx.astype(np.int64)), torch.from_numpy(scores)
 
 
 def group_instances(
@@ -212,7 +246,8 @@ def group_instances(
         i = int(new_id[k])
         mask = np.zeros((h_full, w_full), bool)
         mask[ys_s[bounds[i]: bounds[i + 1]], xs_s[bounds[i]: bounds[i + 1]]] = True
-        instances.append(InstanceMask(i, mask, float(cscores[k]) * float(conf_sum[k] / counts[k])))
+        instances.append(InstanceMask(i, mask, params.instance_score(float(cscores[k]), float(conf_sum[k] / counts[k]),
+                                                                      int(counts[k]))))
     if bool(far.any()):
         leftover = np.zeros((h_full, w_full), bool)
         leftover[ys[far], xs[far]] = True
@@ -227,16 +262,24 @@ def group_instances(
 def _components_as_instances(
     apple: np.ndarray, confidence: np.ndarray, params: GroupingParams
 ) -> tuple[np.ndarray, list[InstanceMask]]:
-    n, labels = cv2.connectedComponents(apple.astype(np.uint8), connectivity=8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(apple.astype(np.uint8), connectivity=8)
     instance_map = np.full(apple.shape, -1, np.int32)
     instances: list[InstanceMask] = []
-    for lab in range(1, n):
-        mask = labels == lab
-        if int(mask.sum()) < params.min_instance_px:
-            continue
-        iid = len(instances)
-        instance_map[mask] = iid
-        instances.append(InstanceMask(iid, mask, 0.5 * float(confidence[mask].mean())))
+    area = stats[:, cv2.CC_STAT_AREA]
+    keep = np.flatnonzero(area[1:] >= params.min_instance_px) + 1
+    if keep.size == 0:
+        return instance_map, instances
+    conf_sum = np.bincount(labels.ravel(), weights=confidence.ravel().astype(np.float64), minlength=n)
+    new_id = np.full(n, -1, np.int32)
+    new_id[keep] = np.arange(keep.size, dtype=np.int32)
+    instance_map = new_id[labels]
+    for lab in keep.tolist():
+        x, y, w, h = (int(v) for v in stats[lab, :4])
+        mask = np.zeros(apple.shape, bool)
+        mask[y:y + h, x:x + w] = labels[y:y + h, x:x + w] == lab
+        iid = int(new_id[lab])
+        instances.append(InstanceMask(iid, mask, params.instance_score(None, float(conf_sum[lab] / area[lab]),
+                                                                       int(area[lab]))))
     return instance_map, instances
 
 

@@ -44,6 +44,8 @@ class PerceptionConfig:
     robust: ap.RobustFitConfig = field(default_factory=ap.RobustFitConfig)
     baseline: ap.BaselineConfig = field(default_factory=ap.BaselineConfig)
     petiole: ap.PetioleConfig = field(default_factory=ap.PetioleConfig)
+    # implausible fits (too few points or depth, large residual, clamped radius, low confidence) are not queued
+    plausibility: ap.PlausibilityConfig = field(default_factory=ap.PlausibilityConfig)
     queue_order: str = "nearest"
     label_stride: int = 2  # the dashboard label image is subsampled by this factor
     # leaves and background pixels are deprojected on a grid of this stride (a 5 mm voxel spans
@@ -72,6 +74,7 @@ class AppleEstimate:
     fits_world: dict[str, ap.SphereFit]  # method -> fit with the centre in world
     n_points: int
     segmentation_confidence: float
+    rejected: str | None = None  # why the plausibility check kept it out of the queue (None: queued)
 
 
 @dataclass
@@ -80,8 +83,8 @@ class SceneUpdate:
     stamp_ns: int
     clouds_world: dict[PixelClass, LabeledPointCloud]
     clouds_camera: dict[PixelClass, LabeledPointCloud]
-    detections: list[AppleDetection]  # in queue order
-    estimates: list[AppleEstimate]
+    detections: list[AppleDetection]  # in queue order (plausible estimates only)
+    estimates: list[AppleEstimate]  # every fitted apple, rejected ones too (``AppleEstimate.rejected``)
     labels: LabelImage
     masks: SceneMasks
     tool_pose_world: np.ndarray  # T_world_tool at capture
@@ -260,9 +263,13 @@ def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig 
         except ap.SphereFitError as exc:
             skipped[am.instance_id] = str(exc)
             continue
-        estimates.append(AppleEstimate(am.instance_id, fits, int(pts.shape[0]), am.confidence))
         fit = fits[cfg.method]
         conf = am.confidence * (fit.inlier_fraction if fit.method == ap.ROBUST else 1.0)
+        why = ap.implausibility(fit, conf, cfg.plausibility, mask_px=int(np.count_nonzero(am.crop)))
+        estimates.append(AppleEstimate(am.instance_id, fits, int(pts.shape[0]), am.confidence, why))
+        if why is not None:
+            skipped[am.instance_id] = why
+            continue
         centre = fit.centre_m
         detections.append(AppleDetection(
             apple_id=am.instance_id,

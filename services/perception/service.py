@@ -29,6 +29,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 import threading
@@ -188,7 +189,7 @@ class PerceptionService:
         timings.update(result.timings_ms)
         t3 = time.perf_counter()
         self.queue.replace(result.detections)
-        self._publish(result)
+        self._publish(result, req.run_id)
         t4 = time.perf_counter()
         timings["publish"] = 1e3 * (t4 - t3)
         timings["total"] = 1e3 * (t4 - t0)
@@ -239,10 +240,10 @@ class PerceptionService:
         except ValueError as exc:  # the model's InferenceError: bad image
             raise UpdateFailed(f"bad frame for the model: {exc}", "bad_frame", "inference") from exc
 
-    def _publish(self, result: SceneUpdate) -> None:
+    def _publish(self, result: SceneUpdate, run_id: str = "") -> None:
         for cls, pub in self._cloud_pubs.items():
-            if cls in result.clouds_world:
-                pub.put(result.clouds_world[cls])
+            if cls in result.clouds_world:  # tagged with the run: a new run resets the planner's fused map
+                pub.put(dataclasses.replace(result.clouds_world[cls], run_id=run_id))
         self._apples_pub.put(AppleList(stamp_ns=result.stamp_ns, seq=result.frame_seq, apples=result.detections))
         self._labels_pub.put(result.labels)
 
@@ -306,6 +307,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="apple mask erosion in pixels")
     p.add_argument("--voxel-m", type=float, default=PerceptionConfig.voxel_m, help="cloud voxel size (0 = none)")
     p.add_argument("--background-cloud", action="store_true", help="also build and publish the background cloud")
+    pl = ap.PlausibilityConfig()
+    p.add_argument("--no-plausibility", action="store_true", help="queue every fitted apple (no plausibility check)")
+    p.add_argument("--plausible-min-points", type=int, default=pl.min_points,
+                   help="valid-depth points an apple needs to be queued")
+    p.add_argument("--plausible-min-confidence", type=float, default=pl.min_confidence,
+                   help="detection confidence an apple needs to be queued")
+    p.add_argument("--plausible-max-rms-mm", type=float, default=1e3 * pl.max_rms_m,
+                   help="largest sphere-fit RMS residual (mm) of a queued apple")
     p.add_argument("--oracle-frame", choices=FRAME_SOURCES, default="camera",
                    help="oracle mode: take the frame from the camera service (default) or the twin's render")
     p.add_argument("--capture-timeout", type=float, default=5.0, help="seconds to wait for the camera's frame")
@@ -323,8 +332,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.background_cloud:
         classes = (*classes, PixelClass.BACKGROUND)
     try:
+        plausibility = ap.PlausibilityConfig(enabled=not args.no_plausibility, min_points=args.plausible_min_points,
+                                             min_confidence=args.plausible_min_confidence,
+                                             max_rms_m=1e-3 * args.plausible_max_rms_mm)
         config = PerceptionConfig(apple_erosion_px=args.erosion_px, voxel_m=args.voxel_m, method=args.method,
-                                  queue_order=args.queue_order, cloud_classes=classes)
+                                  queue_order=args.queue_order, cloud_classes=classes, plausibility=plausibility)
     except ValueError as exc:
         parser.error(str(exc))
     segment = None

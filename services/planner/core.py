@@ -2,6 +2,13 @@
 
 ``Planner.solve`` returns the timed segments or raises ``PlanFailure`` carrying the PlanError and the
 problem. Per (scene, target, held apple) checkers and validators are cached.
+
+Goals are ranked by the time the move there costs (the rest-to-rest straight joint-space move under the
+velocity and acceleration limits, ``timing.edge_duration_s``), and the fastest one reachable by a direct
+edge is taken before any OMPL call. The box drop is any point over the box opening with the tool up to
+``box_max_tilt_deg`` from straight down. A box (or joints/pose) move names the held apple, or the planner
+infers it (``infer_held_apple``); a start that collides only with apples or within the padding is left
+along a short, relaxed-checked and validated edge (``_escape``) instead of refused.
 """
 
 from __future__ import annotations
@@ -28,9 +35,11 @@ from pomona.services.planner.goals import (
     solve_many,
 )
 from pomona.services.planner.ompl_planner import PlanningFailed, plan_joint_path
-from pomona.services.planner.scene import SHOULDER_CENTRE_BASE_M, PlanningScene
+from pomona.services.planner.scene import SHOULDER_CENTRE_BASE_M, PlanningScene, SceneConfig
 from pomona.services.planner.soft_cost import leaf_cost, line_leaf_voxels
 from pomona.services.planner.validator import TrajectoryValidator
+
+LOWER_J1, UPPER_J1 = float(rd.lower_limits_rad()[0]), float(rd.upper_limits_rad()[0])
 
 
 @dataclass(frozen=True)
@@ -52,6 +61,21 @@ class PlannerConfig:
     validate: bool = True
     validator_resolution_m: float = 0.004
     checker: CheckerConfig = field(default_factory=CheckerConfig)
+    # the drop over the collection box: the held apple's centre anywhere over the opening (kept this far
+    # inside the inner walls beyond its radius), its bottom this far above the wall tops, its centre at
+    # most box_drop_max_m above the floor (the twin places an apple released < 0.6 m above it), the
+    # tool's z axis within box_max_tilt_deg of straight down; the fastest free one is taken
+    box_margin_m: float = 0.01
+    box_clear_m: float = 0.03
+    box_drop_max_m: float = 0.45
+    box_max_tilt_deg: float = 60.0
+    # a non-apple move whose start collides only with apples (soft in the twin) or only within the
+    # padding (e.g. the end of a validated retreat after the scene changed) first steps out along a short
+    # straight edge checked with the apples soft and this padding (then validated), instead of refusing
+    escape_pad_m: float = 0.003
+    # padding of the second, denser check of an approach or retreat line that the padded check refused
+    line_pad_m: float = 0.003
+    escape_steps_m: tuple[float, ...] = (0.02, 0.04, 0.07, 0.10)
 
 
 class PlanFailure(Exception):  # noqa: N818 (the reply field is "error"; this is the failure)
@@ -101,8 +125,9 @@ class Planner:
         self.scene = scene
         self.config = config or PlannerConfig()
         self.ik = IkSolver()
-        self._checkers: dict[tuple[int | None, float, bool], CollisionChecker] = {}
+        self._checkers: dict[tuple[int | None, float, bool, float | None], CollisionChecker] = {}
         self._validators: dict[tuple[int | None, float, tuple[int, ...]], TrajectoryValidator] = {}
+        self._relaxed: dict[tuple[int | None, float], CollisionChecker] = {}
 
     def cluster_mates(self, apple_id: int) -> tuple[int, ...]:
         """Apples whose surface is within ``cluster_gap_m`` of this one's (touching clusters)."""
@@ -111,11 +136,16 @@ class Planner:
             b.apple_id for b in self.scene.apples.values() if b.apple_id != apple_id
             and np.linalg.norm(b.centre_base_m - a.centre_base_m) - a.radius_m - b.radius_m < self.config.cluster_gap_m))
 
-    def checker(self, target: int | None, held_r: float = 0.0, cluster_soft: bool = False) -> CollisionChecker:
-        """The checker leaving out ``target`` (and, with ``cluster_soft``, the apples touching it)."""
-        key = (target, held_r, cluster_soft)
+    def checker(self, target: int | None, held_r: float = 0.0, cluster_soft: bool = False,
+                pad_m: float | None = None) -> CollisionChecker:
+        """The checker leaving out ``target`` (and, with ``cluster_soft``, the apples touching it); with
+        ``pad_m``, that padding (and a validator margin of a third of it) instead of the configured one."""
+        key = (target, held_r, cluster_soft, pad_m)
         if key not in self._checkers:
-            cfg = CheckerConfig(**{**self.config.checker.__dict__, "attached_radius_m": held_r})
+            over: dict[str, float] = {"attached_radius_m": held_r}
+            if pad_m is not None:
+                over.update(pad_m=pad_m, validator_margin_m=min(self.config.checker.validator_margin_m, pad_m / 3))
+            cfg = CheckerConfig(**{**self.config.checker.__dict__, **over})
             soft = self.cluster_mates(target) if (cluster_soft and target is not None) else ()
             self._checkers[key] = CollisionChecker(self.scene, target, cfg, soft)
         return self._checkers[key]
@@ -146,19 +176,127 @@ class Planner:
 
     @property
     def n_checks(self) -> int:
-        return sum(c.n_checks for c in self._checkers.values())
+        return sum(c.n_checks for c in (*self._checkers.values(), *self._relaxed.values()))
 
     @property
     def check_time_s(self) -> float:
-        return sum(c.check_time_s for c in self._checkers.values())
+        return sum(c.check_time_s for c in (*self._checkers.values(), *self._relaxed.values()))
+
+    def relaxed_checker(self, target: int | None, held_r: float) -> CollisionChecker:
+        """Every apple soft (left out) and the padding cut to ``escape_pad_m``: for stepping out of a
+        start that collides only with apples or within the padding (see ``PlannerConfig``)."""
+        key = (target, held_r)
+        if key not in self._relaxed:
+            pad = self.config.escape_pad_m
+            cfg = CheckerConfig(**{**self.config.checker.__dict__, "attached_radius_m": held_r, "pad_m": pad,
+                                   "validator_margin_m": min(self.config.checker.validator_margin_m, pad / 3)})
+            soft = tuple(sorted(a for a in self.scene.apples if a != target))
+            self._relaxed[key] = CollisionChecker(self.scene, target, cfg, soft)
+        return self._relaxed[key]
+
+    def infer_held_apple(self, q: np.ndarray, held_r: float) -> int | None:
+        """The scene apple that the gripper at ``q`` holds (a request that names no apple but holds one):
+        one of about that radius ahead of tool_frame on its z axis, between the tool (perceived in the
+        gripper) and ``backoff_m`` + 5 cm (where it hung before the retreat); the nearest to that axis."""
+        T = self.ik.solver.robot.fk(np.asarray(q, float))
+        p, z = T[:3, 3], T[:3, 2]
+        best, best_lat = None, 0.03
+        for a in self.scene.apples.values():
+            v = a.centre_base_m - p
+            along = float(v @ z)
+            lat = float(np.linalg.norm(v - along * z))
+            if -0.03 <= along <= self.config.backoff_m + 0.05 and abs(a.radius_m - held_r) <= 0.015 and lat < best_lat:
+                best, best_lat = a.apple_id, lat
+        return best
+
+    def _escape(self, q0: np.ndarray, target: int | None, held_r: float, chk: CollisionChecker,
+                info: dict[str, float]) -> tuple[CollisionChecker, np.ndarray] | None:
+        """A short straight edge from a start that collides only with apples or within the padding to a
+        configuration free under ``chk``: tool_frame backed off along its z axis, lifted, or both, by
+        the shortest of ``escape_steps_m`` that works. None if the start collides at the relaxed check."""
+        relaxed = self.relaxed_checker(target, held_r)
+        if relaxed.in_collision(q0):
+            return None
+        T = self.ik.solver.robot.fk(q0)
+        p, z = T[:3, 3], T[:3, 2]
+        up = np.linalg.inv(np.asarray(self.scene.config.base_pose_world))[:3, :3] @ np.array([0.0, 0.0, 1.0])
+        dirs = [-z, up, (up - z) / max(float(np.linalg.norm(up - z)), 1e-9)]
+        for dist in self.config.escape_steps_m:
+            for d in dirs:
+                q1 = self.ik.solve(IkTarget(p + dist * d, z), q0, max_iter=30)
+                if q1 is None or np.max(np.abs(q1 - q0)) > 0.6 or chk.in_collision(q1):
+                    continue
+                if relaxed.edge_free(q0, q1):
+                    info["escape_m"] = float(dist)
+                    return relaxed, q1
+        return None
+
+    # ------------------------------------------------------------------ the drop over the box
+    def _box_nominal(self) -> IkTarget:
+        T_base_world = np.linalg.inv(np.asarray(self.scene.config.base_pose_world))
+        p = T_base_world[:3, :3] @ np.array(self.scene.config.box_drop_world_m) + T_base_world[:3, 3]
+        return IkTarget(p, T_base_world[:3, :3] @ np.array([0.0, 0.0, -1.0]))
+
+    def _box_goals(self, q0: np.ndarray, held_r: float, seeds: list[np.ndarray]) -> list[np.ndarray]:
+        """IK solutions that hold the apple (at tool_frame) over the box opening: drop points over the
+        opening (the one nearest to where turning joint_1 alone would bring the tool, and a grid), the
+        tool straight down or tilted towards its current direction by up to ``box_max_tilt_deg``; seeded
+        from the start, that joint_1-turned start and home. Plus the nominal drop point straight down
+        from every seed (and, if nothing at all, tilted up to 30 deg)."""
+        cfg = self.config
+        T_bw = np.linalg.inv(np.asarray(self.scene.config.base_pose_world))
+        R_bw, t_bw = T_bw[:3, :3], T_bw[:3, 3]
+        down = R_bw @ np.array([0.0, 0.0, -1.0])
+        nominal = self._box_nominal()
+        out: list[np.ndarray] = []
+        opening = box_opening(self.scene.config)
+        if opening is not None:
+            (bx, by, bz), ix, iy, h = opening
+            ax = max(0.0, ix - held_r - cfg.box_margin_m)
+            ay = max(0.0, iy - held_r - cfg.box_margin_m)
+            zmin, zmax = bz + h + held_r + cfg.box_clear_m, bz + cfg.box_drop_max_m
+            T0 = self.ik.solver.robot.fk(q0)
+            p0, z0 = T0[:3, 3], T0[:3, 2]
+            c_base = R_bw @ np.array([bx, by, bz]) + t_bw
+            turn = float(np.arctan2(c_base[1], c_base[0]) - np.arctan2(p0[1], p0[0]))
+            turn = (turn + np.pi) % (2 * np.pi) - np.pi
+            q_turn = q0.copy()  # the shorter turn within the joint limit (else as far as the limit allows)
+            turns = [c for c in (turn, turn - 2 * np.pi, turn + 2 * np.pi) if LOWER_J1 <= q0[0] + c <= UPPER_J1]
+            q_turn[0] = q0[0] + turns[0] if turns else float(np.clip(q0[0] + turn, LOWER_J1, UPPER_J1))
+            Rz = frames.rot_z(q_turn[0] - q0[0])
+            p_turn_world = R_bw.T @ (Rz @ p0 - t_bw)
+            z_turn = Rz @ z0
+            near = np.array([np.clip(p_turn_world[0], bx - ax, bx + ax), np.clip(p_turn_world[1], by - ay, by + ay),
+                             np.clip(p_turn_world[2], zmin, max(zmin, zmax))])
+            pts_world = [near] + [np.array([bx + sx * ax, by + sy * ay, zz])
+                                  for zz in sorted({zmin, float(near[2])})
+                                  for sx, sy in ((0, 0), (1, 1), (1, -1), (-1, 1), (-1, -1))]
+            axes = [down, _clamp_to_cone(z_turn, down, np.radians(cfg.box_max_tilt_deg))]
+            near_seeds = [q_turn, q0, seeds[1]]  # seeds[1]: home
+            for pw in pts_world:
+                pb = R_bw @ pw + t_bw
+                for axis in axes:
+                    out += solve_many(self.ik, IkTarget(pb, axis), near_seeds, max_solutions=2)
+        out += solve_many(self.ik, nominal, seeds)  # straight down at the nominal point, from every seed
+        if not out:  # drop tilted up to 30 deg from straight down
+            for axis in approach_axes(nominal.approach_base, 30.0)[1:]:
+                out = solve_many(self.ik, IkTarget(nominal.position_base_m, axis), seeds)
+                if out:
+                    break
+        return out
 
     # ------------------------------------------------------------------ the free-space move
     def _free_path(self, checker: CollisionChecker, q0: np.ndarray, q1: np.ndarray, problem: PlanProblem,
-                   info: dict[str, float], deadline: float) -> np.ndarray:
+                   info: dict[str, float], deadline: float, try_direct: bool = True) -> np.ndarray:
         cfg, req = problem.config, problem.request
-        if cfg.direct_first and checker.edge_free(q0, q1):
+        if try_direct and cfg.direct_first and checker.edge_free(q0, q1):
             info["direct"] = info.get("direct", 0) + 1
             return np.stack([q0, q1])
+        if cfg.direct_first:  # one via point (two straight edges) before OMPL: fast paths, no RRT detour
+            via = self._via_path(checker, q0, q1, req.speed_scale)
+            if via is not None:
+                info["via"] = info.get("via", 0) + 1
+                return via
         left = deadline - time.perf_counter()
         if left <= 0:
             raise PlanFailure(PlanError.TIMEOUT, "no time left for OMPL", problem)
@@ -172,6 +310,30 @@ class Planner:
         info["ompl_waypoints"] = float(len(res.path))
         info["simplify_rejected"] = info.get("simplify_rejected", 0) + int(res.simplify_rejected)
         return res.path
+
+    @staticmethod
+    def _via_path(checker: CollisionChecker, q0: np.ndarray, q1: np.ndarray, speed_scale: float) -> np.ndarray | None:
+        """q0 -> v -> q1 for the fastest free via point v among a few cheap ones: the shoulder and elbow
+        (joints 2, 3) raised halfway to home while the others move halfway, the wrist or the base turned
+        first, or home itself; None if every one is blocked."""
+        home = np.array(rd.NAMED_POSES["home"])
+        mid = (q0 + q1) / 2
+        cands = []
+        for w in (0.5, 1.0):
+            v = mid.copy()
+            v[1:3] = (1 - w) * mid[1:3] + w * home[1:3]
+            cands.append(v)
+        for first in ((0,), (3, 4, 5), (0, 3, 4, 5)):  # these joints move first, the rest second
+            v = q0.copy()
+            v[list(first)] = q1[list(first)]
+            cands.append(v)
+        cands.append(home)
+        cands.sort(key=lambda v: timing.edge_duration_s(q0, v, speed_scale) + timing.edge_duration_s(v, q1, speed_scale))
+        for v in cands:
+            path = np.stack([q0, v, q1])
+            if checker.path_free(path):
+                return path
+        return None
 
     def _time(self, checker: CollisionChecker, path: np.ndarray, label: str, problem: PlanProblem,
               info: dict[str, float]) -> JointTrajectory:
@@ -202,48 +364,60 @@ class Planner:
         held = 0.0
         if req.target_kind != "apple":
             held = float((req.options or {}).get("held_apple_radius_m", 0.0))
+            if target is None and held > 0.0:  # which apple is held (still in the scene where it hung)?
+                target = self.infer_held_apple(q0, held)
+                if target is not None:
+                    info["held_apple_inferred"] = float(target)
             if held == 0.0 and target is not None:
                 held = round(self.scene.apples[target].radius_m, 4)
+        label = {"joints": "to_goal", "box": "to_box", "pose": "to_pose"}.get(req.target_kind, "to_pregrasp")
         chk = self.checker(target, held, cluster_soft=target is not None)
+        prefix: list[tuple[str, CollisionChecker, np.ndarray]] = []
         if chk.in_collision(q0):
-            pairs = chk.colliding_pairs(q0) if chk.within_limits(q0) else [("joint", "limit")]
-            raise PlanFailure(PlanError.START_IN_COLLISION, f"start collides: {pairs[:4]}", problem)
+            esc = self._escape(q0, target, held, chk, info) if req.target_kind != "apple" else None
+            if esc is None:
+                pairs = chk.colliding_pairs(q0) if chk.within_limits(q0) else [("joint", "limit")]
+                raise PlanFailure(PlanError.START_IN_COLLISION, f"start collides: {pairs[:4]}", problem)
+            prefix = [(f"{label}_escape", esc[0], np.stack([q0, esc[1]]))]
+            q0 = esc[1]
         rng = np.random.default_rng(zlib.crc32(req.request_id.encode()))
         seeds = default_seeds(q0, rng, cfg.n_ik_random_seeds)
+        s = req.speed_scale
         if req.target_kind == "joints":
             q1 = np.asarray(req.joints_rad, float)
             if chk.in_collision(q1):
                 raise PlanFailure(PlanError.GOAL_IN_COLLISION, f"goal collides: {chk.colliding_pairs(q1)[:4]}",
                                   problem)
-            paths = [("to_goal", chk, self._free_path(chk, q0, q1, problem, info, deadline))]
+            paths = [(label, chk, self._free_path(chk, q0, q1, problem, info, deadline))]
         elif req.target_kind in ("pose", "box"):
             if req.target_kind == "box":
-                T_base_world = np.linalg.inv(np.asarray(self.scene.config.base_pose_world))
-                p = T_base_world[:3, :3] @ np.array(self.scene.config.box_drop_world_m) + T_base_world[:3, 3]
-                tgt = IkTarget(p, T_base_world[:3, :3] @ np.array([0.0, 0.0, -1.0]))
-                label = "to_box"
+                sols = self._box_goals(q0, held, seeds)
+                tgt = self._box_nominal()
             else:
                 T = np.linalg.inv(np.asarray(self.scene.config.base_pose_world)) @ frames.pose_to_matrix(req.pose_world)
                 tgt = IkTarget(T[:3, 3], T[:3, 2])
-                label = "to_pose"
-            sols = solve_many(self.ik, tgt, seeds)
-            if not sols and req.target_kind == "box":  # drop tilted up to 30 deg from straight down
-                for axis in approach_axes(tgt.approach_base, 30.0)[1:]:
-                    sols = solve_many(self.ik, IkTarget(tgt.position_base_m, axis), seeds)
-                    if sols:
-                        break
+                sols = solve_many(self.ik, tgt, seeds)
             if not sols:
                 raise PlanFailure(PlanError.NO_IK, f"no IK for tool_frame at {np.round(tgt.position_base_m, 3)}",
                                   problem)
+            # fastest first: the time of the direct (straight joint-space, rest-to-rest) move there
+            sols.sort(key=lambda q: timing.edge_duration_s(q0, q, s))
             free = [q for q in sols if not chk.in_collision(q)]
             if not free:
                 raise PlanFailure(PlanError.GOAL_IN_COLLISION, f"all {len(sols)} IK solutions collide", problem)
-            free.sort(key=lambda q: float(np.max(np.abs(q - q0) / rd.velocity_limits_rad_s())))
-            last: PlanFailure | None = None
+            info["goal_candidates"] = float(len(sols))
             paths = []
-            for q1 in free[:3]:
+            if cfg.direct_first:  # the fastest goal whose direct edge is free (no OMPL) among the first few
+                for q1 in free[:6]:
+                    if chk.edge_free(q0, q1):
+                        info["direct"] = info.get("direct", 0) + 1
+                        paths = [(label, chk, np.stack([q0, q1]))]
+                        break
+            last: PlanFailure | None = None
+            for q1 in ([] if paths else free[:3]):
                 try:
-                    paths = [(label, chk, self._free_path(chk, q0, q1, problem, info, deadline))]
+                    paths = [(label, chk, self._free_path(chk, q0, q1, problem, info, deadline,
+                                                          try_direct=not cfg.direct_first))]
                     break
                 except PlanFailure as exc:
                     last = exc
@@ -252,19 +426,20 @@ class Planner:
                 raise last
         else:
             paths = self._apple_paths(problem, chk, q0, seeds, info, deadline)
+        paths = prefix + paths
         tm["plan"] = (time.perf_counter() - t0) * 1e3
         t1 = time.perf_counter()
-        segs = [self._time(c, p, label, problem, info) for label, c, p in paths]
+        segs = [self._time(c, p, name, problem, info) for name, c, p in paths]
         tm["timing"] = (time.perf_counter() - t1) * 1e3
         if cfg.validate:
             t2 = time.perf_counter()
-            for (label, c, _), seg in zip(paths, segs, strict=True):
+            for (name, c, _), seg in zip(paths, segs, strict=True):
                 v = self.validator(c.target_apple_id, c.config.attached_radius_m, c.soft_apple_ids)
                 r = v.validate(seg)
                 info["validator_samples"] = info.get("validator_samples", 0) + r.n_samples
                 if not r.ok:
                     raise PlanFailure(PlanError.VALIDATION_FAILED,
-                                      f"{label}: independent check hit {r.hit} at t={r.first_hit_time_s:.3f} s", problem)
+                                      f"{name}: independent check hit {r.hit} at t={r.first_hit_time_s:.3f} s", problem)
             tm["validate"] = (time.perf_counter() - t2) * 1e3
         info["leaf_cost"] = float(sum(leaf_cost(self.scene, s.positions_rad) for s in segs))
         tm["total"] = (time.perf_counter() - t0) * 1e3
@@ -276,7 +451,10 @@ class Planner:
         apple = self.scene.apples[req.apple_id]
         line_chk = chk  # the apples near the target are soft for this whole harvest (see cluster_gap_m)
         held_chk = self.checker(apple.apple_id, round(apple.radius_m, 4), cluster_soft=True)
-        vmax = rd.velocity_limits_rad_s()
+        # the short approach and retreat lines, where the padded check says no: again with the padding cut
+        # to line_pad_m (denser samples; the validator still checks them unpadded against the raw points)
+        line_fine = self.checker(apple.apple_id, 0.0, cluster_soft=True, pad_m=cfg.line_pad_m)
+        held_fine = self.checker(apple.apple_id, round(apple.radius_m, 4), cluster_soft=True, pad_m=cfg.line_pad_m)
         n_ik = n_coll = 0
         last: PlanFailure | None = None
         if out_of_reach(IkTarget(apple.centre_base_m, apple.approach_base)):
@@ -315,13 +493,15 @@ class Planner:
             sols = level + free_roll
             n_ik += len(sols)
             found += sols
-            # nearest pre-grasp first (in time at full speed; a free roll counts extra), lazily checked
-            sols.sort(key=lambda q: float(np.max(np.abs(q - q0) / vmax))
+            # fastest pre-grasp first (the direct move's time under the velocity and acceleration limits; a free
+            # roll counts extra), lazily checked
+            sols.sort(key=lambda q: timing.edge_duration_s(q0, q, req.speed_scale)
                       + cfg.leaf_weight_s * leaf_cost(self.scene, q[None, :])
                       + (0.0 if any(q is l_ for l_ in level) else cfg.free_roll_penalty_s))
-            n_tried = 0
+            # (pre-grasp, approach line, its checker, the retreat's), fastest first
+            valid: list[tuple[np.ndarray, np.ndarray, CollisionChecker, CollisionChecker]] = []
             for q_pre in sols:
-                if n_tried == 3:
+                if len(valid) == 3:
                     break
                 if chk.in_collision(q_pre):
                     n_coll += 1
@@ -329,27 +509,38 @@ class Planner:
                 line = straight_line(self.ik, q_pre, pre, grasp)
                 if line is None:
                     continue
-                if not line_chk.path_free(line):
+                a_chk = _first_free(line, line_chk, line_fine)
+                if a_chk is None:
                     n_coll += 1
                     info["approach_collides"] = info.get("approach_collides", 0) + 1
                     continue
-                if not held_chk.path_free(line[::-1]):
+                r_chk = _first_free(line[::-1], held_chk, held_fine)
+                if r_chk is None:
                     n_coll += 1
                     info["retreat_collides"] = info.get("retreat_collides", 0) + 1
                     continue
-                n_tried += 1
-                try:
-                    path = self._free_path(chk, q0, q_pre, problem, info, deadline)
-                except PlanFailure as exc:
-                    last = exc
-                    if exc.error is PlanError.TIMEOUT:
-                        raise
-                    continue
+                valid.append((q_pre, line, a_chk, r_chk))
+            # the fastest one reachable by a direct edge, else OMPL to each in turn
+            direct = [k for k, v in enumerate(valid) if cfg.direct_first and chk.edge_free(q0, v[0])]
+            for k in direct[:1] or range(len(valid)):
+                q_pre, line, a_chk, r_chk = valid[k]
+                if direct:
+                    info["direct"] = info.get("direct", 0) + 1
+                    path = np.stack([q0, q_pre])
+                else:
+                    try:
+                        path = self._free_path(chk, q0, q_pre, problem, info, deadline, try_direct=False)
+                    except PlanFailure as exc:
+                        last = exc
+                        if exc.error is PlanError.TIMEOUT:
+                            raise
+                        continue
                 info["approach_tilt_deg"] = float(np.degrees(np.arccos(np.clip(
                     axis @ apple.approach_base / np.linalg.norm(apple.approach_base), -1, 1))))
                 info["leaf_cost_approach"] = float(leaf_cost(self.scene, line))
-                return [("to_pregrasp", chk, path), ("approach", line_chk, line),
-                        ("retreat", held_chk, line[::-1].copy())]
+                info["fine_line_checks"] = float((a_chk is line_fine) + (r_chk is held_fine))
+                return [("to_pregrasp", chk, path), ("approach", a_chk, line),
+                        ("retreat", r_chk, line[::-1].copy())]
         if last is not None:
             raise last
         if n_coll:
@@ -360,6 +551,36 @@ class Planner:
             raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id}: no IK for any pre-grasp "
                               f"within {cfg.approach_cone_deg:g} deg of the approach axis", problem)
         raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id}: no IK along the approach line", problem)
+
+
+def _first_free(path: np.ndarray, *checkers: CollisionChecker) -> CollisionChecker | None:
+    """The first checker that finds ``path`` free (None if none does)."""
+    return next((c for c in checkers if c.path_free(path)), None)
+
+
+def box_opening(config: SceneConfig) -> tuple[tuple[float, float, float], float, float, float] | None:
+    """The collection box of the scene's static boxes (``cell_boxes`` layout), in world: (centre of the
+    floor's top face, inner half x, inner half y, wall height); None if the scene has no box."""
+    boxes = {b.name: b for b in config.static_boxes}
+    floor, wall = boxes.get("box_floor"), boxes.get("box_wall_xp")
+    if floor is None or wall is None:
+        return None
+    t = 2.0 * floor.half_extents_m[2]
+    cx, cy, cz = floor.centre_world_m
+    return ((cx, cy, cz + t / 2), floor.half_extents_m[0] - t, floor.half_extents_m[1] - t, 2.0 * wall.half_extents_m[2])
+
+
+def _clamp_to_cone(axis: np.ndarray, centre: np.ndarray, max_rad: float) -> np.ndarray:
+    """``axis`` turned towards ``centre`` until it is within ``max_rad`` of it (unit vectors)."""
+    a = axis / np.linalg.norm(axis)
+    ang = float(np.arccos(np.clip(a @ centre, -1.0, 1.0)))
+    if ang <= max_rad:
+        return a
+    perp = a - (a @ centre) * centre
+    n = float(np.linalg.norm(perp))
+    if n < 1e-9:
+        return centre.copy()
+    return np.cos(max_rad) * centre + np.sin(max_rad) * perp / n
 
 
 def _subdivide(path: np.ndarray, k: int) -> np.ndarray:

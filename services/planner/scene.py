@@ -2,8 +2,11 @@
 
 Everything is expressed in ``base_link`` (the planner's frame; the pinocchio model's root). Hard points
 (branches, trunks, poles, wires) become a voxel occupancy set at ``resolution_m`` (1 cm default), cropped
-to ``max_range_m`` from the base and below the base; it is rebuilt from scratch on every scene update,
-like MoveIt's octomap updater in the thesis. Leaves become a coarser soft voxel grid that is only a cost.
+to ``max_range_m`` from the base and below the base. Leaves become a coarser soft voxel grid that is only a
+cost. :func:`build_scene` builds a scene from scratch out of the clouds it is given; :class:`SceneMemory`
+decides which clouds those are: the branch, wire and leaf clouds of the last scene updates of one harvest
+run fused in world (``accumulate``, the default: the observation views add up to one map), or only the
+newest update's (``clear``, like MoveIt's octomap updater in the thesis).
 Apples become spheres with a petiole cylinder on top; the target apple is left out per request.
 """
 
@@ -229,3 +232,128 @@ def build_scene(config: SceneConfig, clouds: list[LabeledPointCloud], apples: Ap
 
 def empty_scene(config: SceneConfig | None = None) -> PlanningScene:
     return build_scene(config or SceneConfig(), [], None)
+
+
+# --------------------------------------------------------------------------- memory over scene updates
+
+SCENE_MEMORY_POLICIES = ("accumulate", "clear")
+FUSED_CLASSES = (*HARD_CLASSES, *SOFT_CLASSES)
+
+
+@dataclass(frozen=True)
+class MemoryConfig:
+    """How the hard and soft clouds of successive scene updates are kept.
+
+    ``accumulate`` fuses the branch, wire and leaf clouds of the last ``max_updates`` scene updates of one
+    harvest run (and none older than ``max_age_s`` before the newest, by the clouds' stamps) into one map in
+    world; ``clear`` keeps only the newest update (the thesis: the octomap is cleared per update). Points of
+    the fused map are de-duplicated on a ``dedup_m`` grid in world (the newest observation of a cell wins).
+    Apples and the background always come from the newest update only."""
+
+    policy: str = "accumulate"
+    max_updates: int = 16
+    max_age_s: float = 300.0
+    dedup_m: float = 0.005
+
+    def __post_init__(self) -> None:
+        if self.policy not in SCENE_MEMORY_POLICIES:
+            raise ValueError(f"scene memory policy must be one of {SCENE_MEMORY_POLICIES}, got {self.policy!r}")
+        if self.max_updates < 1:
+            raise ValueError(f"max_updates must be >= 1, got {self.max_updates}")
+        if not self.max_age_s > 0:
+            raise ValueError(f"max_age_s must be positive, got {self.max_age_s}")
+        if not 0.0005 <= self.dedup_m <= 0.05:
+            raise ValueError(f"dedup_m must be in [0.0005, 0.05], got {self.dedup_m}")
+
+
+@dataclass
+class _Update:
+    seq: int
+    stamp_ns: int
+    clouds: dict[int, LabeledPointCloud]  # PixelClass value -> that class's cloud of this update
+
+
+def _cloud_class(cloud: LabeledPointCloud) -> int:
+    """The class of a per-class cloud (perception publishes one cloud per class)."""
+    if cloud.class_id.size == 0:
+        return -1
+    cls = np.unique(cloud.class_id)
+    if cls.size != 1:
+        raise SceneError(f"expected a per-class cloud (one class), got classes {cls.tolist()}", cloud)
+    return int(cls[0])
+
+
+class SceneMemory:
+    """The clouds of the scene updates of one harvest run, fused in world (pure; not thread-safe).
+
+    :meth:`add` takes each per-class cloud as it arrives (clouds of one update share their ``seq``);
+    a cloud tagged with another ``run_id`` than the memory's starts a new run and forgets everything.
+    :meth:`clouds` gives one cloud per class for :func:`build_scene`: the fused hard and soft classes
+    and the newest update's other classes. Stale cells are not cleared by free space seen in a newer
+    view (the clouds carry no camera pose or rays): a branch cell stays until it ages out."""
+
+    def __init__(self, config: MemoryConfig | None = None) -> None:
+        self.config = config or MemoryConfig()
+        self.run_id = ""
+        self._updates: dict[int, _Update] = {}
+
+    @property
+    def n_updates(self) -> int:
+        return len(self._updates)
+
+    def reset(self, run_id: str = "") -> None:
+        self.run_id = run_id
+        self._updates = {}
+
+    def add(self, cloud: LabeledPointCloud) -> bool:
+        """Keep ``cloud``; False when it is a late cloud of an earlier run (older than what is kept)."""
+        if cloud.frame_id != "world":
+            raise SceneError(f"clouds must be in frame 'world', got {cloud.frame_id!r}", cloud)
+        cls = _cloud_class(cloud)
+        if cloud.run_id != self.run_id:
+            if self._updates and cloud.stamp_ns < max(u.stamp_ns for u in self._updates.values()):
+                return False
+            self.reset(cloud.run_id)
+        u = self._updates.get(cloud.seq)
+        if u is None:
+            u = self._updates[cloud.seq] = _Update(cloud.seq, cloud.stamp_ns, {})
+        u.stamp_ns = max(u.stamp_ns, cloud.stamp_ns)
+        u.clouds[cls] = cloud
+        self._forget()
+        return True
+
+    def _forget(self) -> None:
+        cfg = self.config
+        keep = 1 if cfg.policy == "clear" else cfg.max_updates
+        ordered = sorted(self._updates.values(), key=lambda u: u.seq, reverse=True)
+        newest_ns = ordered[0].stamp_ns if ordered else 0
+        kept = [u for u in ordered[:keep] if newest_ns - u.stamp_ns <= cfg.max_age_s * 1e9]
+        self._updates = {u.seq: u for u in kept}
+
+    def clouds(self) -> list[LabeledPointCloud]:
+        """One world cloud per class: the hard and soft classes fused over the kept updates (newest first,
+        de-duplicated), every other class from the newest update that has it."""
+        if not self._updates:
+            return []
+        ordered = sorted(self._updates.values(), key=lambda u: u.seq, reverse=True)
+        seq, stamp = ordered[0].seq, ordered[0].stamp_ns
+        out: list[LabeledPointCloud] = []
+        fused = {int(k) for k in FUSED_CLASSES}
+        for cls in sorted({c for u in ordered for c in u.clouds}):
+            if cls < 0:
+                continue
+            parts = [u.clouds[cls] for u in ordered if cls in u.clouds]
+            if cls not in fused:
+                out.append(parts[0])
+                continue
+            xyz = np.concatenate([p.xyz_m for p in parts]).astype(np.float32) if parts else np.zeros((0, 3), np.float32)
+            if xyz.shape[0]:
+                cell = np.floor(xyz.astype(np.float64) / self.config.dedup_m).astype(np.int64) + (1 << 20)
+                keys = (cell[:, 0] << 42) | (cell[:, 1] << 21) | cell[:, 2]  # one int per cell (|xyz| < 5 km)
+                _, first = np.unique(keys, return_index=True)  # the first (newest) point of each cell
+                xyz = xyz[np.sort(first)]
+            n = xyz.shape[0]
+            out.append(LabeledPointCloud(stamp_ns=stamp, seq=seq, frame_id="world", xyz_m=xyz,
+                                         class_id=np.full(n, cls, dtype=np.uint8),
+                                         instance_id=np.full(n, -1, dtype=np.int32), run_id=self.run_id))
+        return out

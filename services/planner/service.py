@@ -1,8 +1,10 @@
 """``pomona planner``: the motion-planner service.
 
 * subscribes to ``ks.perception_clouds`` (one LabeledPointCloud per class) and ``ks.perception_apples``
-  (AppleList); a worker thread rebuilds the planning scene from scratch after each update and publishes
-  a PlanningSceneSummary on ``ks.planner_scene``;
+  (AppleList); a worker thread rebuilds the planning scene after each update and publishes a
+  PlanningSceneSummary on ``ks.planner_scene``. ``--scene-memory accumulate`` (default) fuses the branch,
+  wire and leaf clouds of the run's last updates in world (a cloud tagged with a new ``run_id`` starts an
+  empty map); ``clear`` uses the newest update only (the thesis). Apples always come from the newest update;
 * answers ``ks.planner_plan`` (PlanRequest -> PlanReply): segments [to_pregrasp, approach, retreat] for
   an apple, [to_box] for the box, [to_pose] / [to_goal] for a pose or joints; errors no_ik,
   start_in_collision, goal_in_collision, timeout, no_path, invalid_request, validation_failed;
@@ -21,6 +23,7 @@ import os
 import signal
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 from pomona.common.keys import KeySpace
@@ -43,17 +46,27 @@ from pomona.common.transport import (
     subscribe,
 )
 from pomona.services.planner.core import PlanFailure, Planner, PlannerConfig, build_problem
-from pomona.services.planner.scene import SceneConfig, SceneError, base_pose, build_scene, cell_boxes
+from pomona.services.planner.scene import (
+    SCENE_MEMORY_POLICIES,
+    MemoryConfig,
+    SceneConfig,
+    SceneError,
+    SceneMemory,
+    base_pose,
+    build_scene,
+    cell_boxes,
+)
 
 log = logging.getLogger("pomona.planner")
 
 
 class PlannerService:
-    def __init__(self, session, ks: KeySpace, scene_config: SceneConfig, planner_config: PlannerConfig) -> None:
+    def __init__(self, session, ks: KeySpace, scene_config: SceneConfig, planner_config: PlannerConfig,
+                 memory_config: MemoryConfig | None = None) -> None:
         self.session, self.ks = session, ks
         self.scene_config, self.planner_config = scene_config, planner_config
         self._lock = threading.Lock()
-        self._clouds: dict[int, LabeledPointCloud] = {}
+        self._memory = SceneMemory(memory_config)
         self._apples: AppleList | None = None
         self._dirty = threading.Event()
         self._stop = threading.Event()
@@ -71,8 +84,13 @@ class PlannerService:
 
     def _on_cloud(self, cloud: LabeledPointCloud) -> None:
         with self._lock:
-            cls = int(cloud.class_id[0]) if cloud.class_id.size else -1
-            self._clouds[cls] = cloud
+            try:
+                if not self._memory.add(cloud):
+                    log.info("cloud seq %d of an earlier run %r ignored", cloud.seq, cloud.run_id)
+                    return
+            except SceneError as exc:
+                log.warning("cloud seq %d rejected: %s", cloud.seq, exc)
+                return
         self._dirty.set()
 
     def _on_apples(self, apples: AppleList) -> None:
@@ -86,10 +104,12 @@ class PlannerService:
                 continue
             time.sleep(0.02)  # let the rest of one perception update arrive
             self._dirty.clear()
+            t0 = time.perf_counter()
             with self._lock:
-                newest = max((c.seq for c in self._clouds.values()), default=-1)
-                clouds = [c for c in self._clouds.values() if c.seq == newest]
+                clouds = self._memory.clouds()
+                n_updates, run_id = self._memory.n_updates, self._memory.run_id
                 apples = self._apples
+            fuse_ms = (time.perf_counter() - t0) * 1e3
             try:
                 scene = build_scene(self.scene_config, clouds, apples)
             except SceneError as exc:
@@ -98,9 +118,11 @@ class PlannerService:
             planner = Planner(scene, self.planner_config)
             with self._plan_lock:
                 self.planner = planner
-            self._scene_pub.put(scene.summary())
-            log.info("scene seq %d: %d hard voxels, %d leaf voxels, %d apples, built in %.1f ms", scene.cloud_seq,
-                     scene.n_hard_voxels, scene.n_soft_voxels, len(scene.apples), scene.build_ms)
+            self._scene_pub.put(replace(scene.summary(), n_updates=n_updates, run_id=run_id,
+                                        build_ms=scene.build_ms + fuse_ms))
+            log.info("scene seq %d: %d hard voxels, %d leaf voxels, %d apples from %d updates of run %r, "
+                     "built in %.1f ms (fusing %.1f ms)", scene.cloud_seq, scene.n_hard_voxels, scene.n_soft_voxels,
+                     len(scene.apples), n_updates, run_id, scene.build_ms, fuse_ms)
             # build the per-apple checkers ahead of the queries, one apple at a time so queries interleave
             prep_ms = 0.0
             for aid in list(scene.apples):
@@ -144,13 +166,24 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pomona planner", description=__doc__.split("\n\n")[0])
     p.add_argument("--robot-id", default=os.environ.get("POMONA_ROBOT_ID", "default"))
     p.add_argument("--config", help="zenoh JSON5 config file (else POMONA_ZENOH_* environment variables)")
-    p.add_argument("--base-xyz", type=float, nargs=3, default=(0.0, 0.0, 0.60), metavar=("X", "Y", "Z"),
+    p.add_argument("--base-xyz", type=float, nargs=3, default=(0.0, 0.0, 0.75), metavar=("X", "Y", "Z"),
                    help="base_link position in world (m); default: the twin's generated station")
     p.add_argument("--base-yaw", type=float, default=float(np.pi / 2), help="base_link yaw about world z (rad)")
-    p.add_argument("--box-xyz", type=float, nargs=3, default=(0.0, -0.36, 0.61), metavar=("X", "Y", "Z"),
+    p.add_argument("--box-xyz", type=float, nargs=3, default=(0.35, 0.0, 0.76), metavar=("X", "Y", "Z"),
                    help="centre of the collection box's floor in world (m); default: the generated station")
+    p.add_argument("--platform-centre-xy", type=float, nargs=2, default=(0.10, -0.15), metavar=("X", "Y"),
+                   help="centre of the platform under the base in world (m); default: the generated station")
+    p.add_argument("--platform-half", type=float, nargs=2, default=(0.42, 0.40), metavar=("HX", "HY"),
+                   help="half sizes of the platform in world x and y (m); default: the generated station")
     p.add_argument("--resolution", type=float, default=0.01, help="hard voxel size (m)")
     p.add_argument("--max-range", type=float, default=1.1, help="drop points farther than this from the base (m)")
+    p.add_argument("--scene-memory", choices=SCENE_MEMORY_POLICIES, default="accumulate",
+                   help="accumulate: fuse the branch/wire/leaf clouds of a run's scene updates in world; "
+                   "clear: rebuild from the newest update only (the thesis)")
+    p.add_argument("--memory-max-updates", type=int, default=MemoryConfig.max_updates,
+                   help="scene updates kept in the fused map (older ones are forgotten)")
+    p.add_argument("--memory-max-age-s", type=float, default=MemoryConfig.max_age_s,
+                   help="forget updates stamped this long before the newest (s)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -165,13 +198,20 @@ def main(argv: list[str] | None = None) -> int:
     scene_config = SceneConfig(resolution_m=args.resolution, max_range_m=args.max_range,
                                base_pose_world=base_pose(tuple(args.base_xyz), args.base_yaw),
                                crop_below_base_m=bz - 0.02,
-                               static_boxes=cell_boxes(bz, box_centre_m=tuple(args.box_xyz)),
+                               static_boxes=cell_boxes(bz, platform_centre_xy_m=tuple(args.platform_centre_xy),
+                                                       platform_half_m=tuple(args.platform_half),
+                                                       box_centre_m=tuple(args.box_xyz)),
                                box_drop_world_m=(args.box_xyz[0], args.box_xyz[1], args.box_xyz[2] + 0.25))
+    try:
+        memory_config = MemoryConfig(policy=args.scene_memory, max_updates=args.memory_max_updates,
+                                     max_age_s=args.memory_max_age_s)
+    except ValueError as exc:
+        raise SystemExit(f"pomona planner: {exc}") from None
     session = open_session(cfg)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    service = PlannerService(session, ks, scene_config, PlannerConfig())
+    service = PlannerService(session, ks, scene_config, PlannerConfig(), memory_config)
     log.info("answering %s", ks.planner_plan)
     try:
         while not stop.is_set():

@@ -38,6 +38,14 @@ def lower_bound_s(q0: np.ndarray, q1: np.ndarray, speed_scale: float) -> float:
     return float(np.max(_rest_to_rest_time(q1 - q0, v, a)))
 
 
+def edge_duration_s(q0: np.ndarray, q1: np.ndarray, speed_scale: float) -> float:
+    """Duration of the rest-to-rest straight joint-space edge q0 -> q1 as :func:`time_linear` times it
+    (a synchronised trapezoid under the velocity and acceleration limits): the motion time of a direct
+    edge, >= :func:`lower_bound_s`. Used to rank goal candidates by the time they cost."""
+    v, a = limits(speed_scale)
+    return _edge_profile(np.asarray(q1, float) - np.asarray(q0, float), v, a)[2]
+
+
 def _edge_profile(dq: np.ndarray, v: np.ndarray, a: np.ndarray) -> tuple[float, float, float]:
     """Path-parameter limits (sdot_max, sddot_max) and duration of a synchronised trapezoid."""
     ad = np.abs(dq)
