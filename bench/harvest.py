@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import signal
 import statistics
 import time
@@ -252,9 +253,24 @@ def plots(results: dict[str, dict[str, Any]], per_mode_attempts: dict[str, list[
     return files
 
 
+# the bench reads frames only through capture queries; the twin renders in software, so its camera
+# stream (for dashboards) is slowed to this rate to keep the CPU for the stack under test
+CAMERA_RATE_HZ = 0.1
+
+
+def _service_extra(extra_planner: tuple[str, ...],
+                   extra_services: dict[str, tuple[str, ...]] | None) -> dict[str, tuple[str, ...]]:
+    """Extra command-line flags per stack service: the planner's, the slow camera stream, and --service-arg."""
+    extra: dict[str, tuple[str, ...]] = {"planner": extra_planner, "camera": ("--rate", f"{CAMERA_RATE_HZ:g}")}
+    for name, flags in (extra_services or {}).items():
+        extra[name] = (*extra.get(name, ()), *flags)
+    return extra
+
+
 def run_scene(scene: str, *, seed: int | None, scene_file: str | None, mode: str, out: Path, policy: str, order: str,
               time_factor: float, timeout_s: float, robot_id: str, extra_orch: tuple[str, ...] = (),
-              echo: bool = False, extra_planner: tuple[str, ...] = ()) -> SceneRun:
+              echo: bool = False, extra_planner: tuple[str, ...] = (),
+              extra_services: dict[str, tuple[str, ...]] | None = None) -> SceneRun:
     """One scene: start the stack, read the twin's truth, harvest, stop, collect."""
     from pomona.common.messages import SimGroundTruth, SimRequest
     from pomona.common.transport import TransportError, query
@@ -271,7 +287,7 @@ def run_scene(scene: str, *, seed: int | None, scene_file: str | None, mode: str
             "--no-autostart", "--quiet", *extra_orch)
     cfg = StackConfig(robot_id=robot_id, seed=seed, scene_file=scene_file, perception=mode, time_factor=time_factor,
                       orchestrator_args=orch, log_dir=str(out / f"{scene}.logs"),
-                      echo=("orchestrator",) if echo else (), show_health=echo, extra={"planner": extra_planner})
+                      echo=("orchestrator",) if echo else (), show_health=echo, extra=_service_extra(extra_planner, extra_services))
     stack = Stack(cfg)
     t0 = time.monotonic()
     stack.start()
@@ -350,7 +366,8 @@ def load_runs(mode_dir: Path) -> list[SceneRun]:
 
 def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, order: str, time_factor: float,
                      timeout_s: float, robot_id: str, echo: bool = False, progress=None,
-                     extra_orch: tuple[str, ...] = (), extra_planner: tuple[str, ...] = ()) -> list[SceneRun]:
+                     extra_orch: tuple[str, ...] = (), extra_planner: tuple[str, ...] = (),
+                     extra_services: dict[str, tuple[str, ...]] | None = None) -> list[SceneRun]:
     """Generated scenes share one station, so one stack serves them all: the twin is reset to each
     seed (``ks.sim_reset``) and a fresh orchestrator process harvests it. Saves the start-up of
     five processes per scene; every scene still starts from the twin's fresh state."""
@@ -364,7 +381,7 @@ def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, ord
 
     out.mkdir(parents=True, exist_ok=True)
     cfg = StackConfig(robot_id=robot_id, seed=seeds[0], perception=mode, time_factor=time_factor, orchestrator=False,
-                      log_dir=str(out / "stack.logs"), echo=(), show_health=echo, extra={"planner": extra_planner})
+                      log_dir=str(out / "stack.logs"), echo=(), show_health=echo, extra=_service_extra(extra_planner, extra_services))
     orch_station = station_flags(cfg).get("orchestrator", ())
     stack = Stack(cfg)
     stack.start()
@@ -483,8 +500,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="planner --scene-memory (default: the planner's, accumulate; clear = the thesis)")
     p.add_argument("--retry-refusals", action="store_true",
                    help="orchestrator --retry-refusals: retry permanent planner refusals (the earlier rule)")
-    p.add_argument("--survey", action="store_true",
-                   help="orchestrator --survey: look from every view before the first pick")
+    p.add_argument("--view-offsets", default=None,
+                   help="orchestrator --view-offsets: observation poses as joint offsets 'a,b,c,d,e,f;...' (rad)")
+    p.add_argument("--no-survey", action="store_true",
+                   help="orchestrator --no-survey: pick what the first view shows before looking from the others")
+    p.add_argument("--service-arg", action="append", default=[], metavar="SERVICE=FLAGS",
+                   help="extra flags for one stack service, e.g. perception='--hard-shadow-m 0' (repeatable)")
     p.add_argument("--timeout-per-scene-s", type=float, default=900.0)
     p.add_argument("--out", required=True)
     p.add_argument("--echo", action="store_true", help="show the orchestrator's live lines")
@@ -516,9 +537,18 @@ def main(argv: list[str] | None = None) -> int:
     extra_orch: tuple[str, ...] = () if args.views is None else ("--views", str(args.views))
     if args.retry_refusals:
         extra_orch += ("--retry-refusals",)
-    if args.survey:
-        extra_orch += ("--survey",)
+    if args.no_survey:
+        extra_orch += ("--no-survey",)
+    if args.view_offsets:
+        extra_orch += ("--view-offsets", args.view_offsets)
     extra_planner: tuple[str, ...] = () if args.scene_memory is None else ("--scene-memory", args.scene_memory)
+    extra_services: dict[str, tuple[str, ...]] = {}
+    for item in args.service_arg:
+        name, sep, flags = item.partition("=")
+        if not sep or name not in ("sim", "camera", "perception", "planner", "arm"):
+            raise SystemExit(f"--service-arg takes SERVICE=FLAGS with SERVICE one of sim, camera, perception, "
+                             f"planner, arm; got {item!r}")
+        extra_services[name] = (*extra_services.get(name, ()), *shlex.split(flags))
     signal.signal(signal.SIGTERM, _interrupt)  # stop the stacks cleanly (their finally blocks run)
     results: dict[str, dict[str, Any]] = {}
     t_start = time.monotonic()
@@ -537,19 +567,20 @@ def main(argv: list[str] | None = None) -> int:
                                     policy=args.policy, order=args.order, time_factor=args.time_factor,
                                     timeout_s=args.timeout_per_scene_s, robot_id=f"bench{os.getpid()}{mode}",
                                     echo=args.echo, progress=progress, extra_orch=extra_orch,
-                                    extra_planner=extra_planner)
+                                    extra_planner=extra_planner, extra_services=extra_services)
         else:
             for k, (name, seed, file) in enumerate(scenes):
                 runs.append(run_scene(name, seed=seed, scene_file=file, mode=mode, out=out / mode, policy=args.policy,
                                       order=args.order, time_factor=args.time_factor,
                                       timeout_s=args.timeout_per_scene_s, robot_id=f"bench{os.getpid()}{mode[0]}{k}",
-                                      echo=args.echo, extra_orch=extra_orch, extra_planner=extra_planner))
+                                      echo=args.echo, extra_orch=extra_orch, extra_planner=extra_planner,
+                                      extra_services=extra_services))
                 progress(runs)
         bar.close()
         results[mode] = _with_details(runs)
     write_outputs(out, results, {"scenes": [s[0] for s in scenes], "policy": args.policy, "order": args.order,
-                                 "views": args.views, "time_factor": args.time_factor,
+                                 "views": args.views, "view_offsets": args.view_offsets, "time_factor": args.time_factor,
                                  "scene_memory": args.scene_memory or "accumulate (planner default)",
-                                 "retry_refusals": args.retry_refusals, "survey": args.survey,
+                                 "retry_refusals": args.retry_refusals, "survey": not args.no_survey,
                                  "bench_wall_s": time.monotonic() - t_start})
     return 0

@@ -62,11 +62,14 @@ def test_whole_stack_harvests_a_seeded_scene_into_the_box(tmp_path):
         code = stack.wait_for_exit("orchestrator", 600.0)
         assert code == 0, f"orchestrator exit {code}; see {tmp_path / 'logs' / 'orchestrator.log'}"
         after = query(s, stack.ks.sim_ground_truth, SimRequest(action="ground_truth"), SimGroundTruth, 10.0)
+        deadline = time.monotonic() + 5.0  # the last state may still be in flight when the process has exited
+        while (not seen or seen[-1] != "DONE") and time.monotonic() < deadline:
+            time.sleep(0.05)
         states.undeclare()
         # the thesis's states, in order, each published on its transition
         firsts = [seen.index(x) for x in ("SETUP", "HOME", "INIT", "GET_APPLE_POSE", "PLAN_AND_EXECUTE", "GRASP",
                                           "PLACE")]
-        assert firsts == sorted(firsts) and seen[-1] == "DONE"
+        assert firsts == sorted(firsts) and seen[-1] == "DONE", seen
         atts = read_attempts(records)
         placed = [a for a in atts if a["placed"]]
         in_box = [a for a in after.apples if a.in_box]
@@ -78,9 +81,14 @@ def test_whole_stack_harvests_a_seeded_scene_into_the_box(tmp_path):
         # the planner's map is this run's (the orchestrator's run_id reached it through perception's
         # clouds) and fuses every scene update of the run
         run = json.loads(summary.read_text())
+        want = min(16, len(run["stats"]["scene_updates"]))
+        deadline = time.monotonic() + 10.0  # the planner fuses the last update on its own thread
         scene = fetch_latest(s, stack.ks.planner_scene, PlanningSceneSummary, 5.0)
+        while scene is not None and scene.n_updates < want and time.monotonic() < deadline:
+            time.sleep(0.2)
+            scene = fetch_latest(s, stack.ks.planner_scene, PlanningSceneSummary, 5.0)
         assert scene is not None and run["run_id"] and scene.run_id == run["run_id"]
-        assert scene.n_updates == min(16, len(run["stats"]["scene_updates"])) >= 1
+        assert scene.n_updates == want >= 1, (scene.n_updates, want)
     finally:
         codes = stack.stop()
     assert all(c == 0 for n, c in codes.items()), f"unclean exits: {codes}"

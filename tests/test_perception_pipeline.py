@@ -15,6 +15,7 @@ from pomona.services.perception.pipeline import (
     BadFrameError,
     PerceptionConfig,
     camera_to_tool_transform,
+    extrude_along_rays,
     run_scene_update,
 )
 
@@ -73,6 +74,29 @@ def test_clouds_are_world_frame_voxelised_and_labelled():
     assert np.all(apple.class_id == PixelClass.APPLE)
     assert out.labels.class_id.shape == (240, 320)
     assert set(out.timings_ms) >= {"masks", "deprojection", "apples"}
+
+
+def test_branch_points_are_extruded_behind_their_surface_along_the_ray():
+    xyz = np.array([[0.0, 0.0, 0.5], [0.3, 0.4, 0.0], [0.1, 0.0, 0.2]], np.float32)
+    group = np.array([int(PixelClass.BRANCH), int(PixelClass.BRANCH), int(PixelClass.LEAVES)])
+    out, grp = extrude_along_rays(xyz, group, int(PixelClass.BRANCH), 0.02, 0.01)
+    assert out.shape == (7, 3) and grp.tolist() == [2, 2, 0, 2, 2, 2, 2]
+    np.testing.assert_allclose(out[:3], xyz)  # the originals first, unchanged
+    # each copy lies on its point's ray, 1 and 2 cm farther from the camera
+    np.testing.assert_allclose(out[3:5], [[0.0, 0.0, 0.51], [0.306, 0.408, 0.0]], atol=1e-6)
+    np.testing.assert_allclose(out[5:7], [[0.0, 0.0, 0.52], [0.312, 0.416, 0.0]], atol=1e-6)
+    same, g = extrude_along_rays(xyz, group, int(PixelClass.BRANCH), 0.0, 0.01)  # off
+    assert same is xyz and g is group
+    # in the scene update: the branch cloud gains the shadow, the other clouds do not change
+    frame, seg, _ = _scene()
+    seg.class_map[200:240, :] = PixelClass.BRANCH  # a band of the back wall labelled branch
+    on = run_scene_update(frame, seg, PerceptionConfig(voxel_m=0.005, hard_shadow_m=0.02))
+    off = run_scene_update(frame, seg, PerceptionConfig(voxel_m=0.005, hard_shadow_m=0.0))
+    n_on, n_off = (o.clouds_world[PixelClass.BRANCH].xyz_m.shape[0] for o in (on, off))
+    assert 2 * n_off < n_on <= 3 * n_off  # two copies per point, a few merge into shared voxels
+    assert on.clouds_world[PixelClass.APPLE].xyz_m.shape == off.clouds_world[PixelClass.APPLE].xyz_m.shape
+    with pytest.raises(ValueError, match="hard_shadow"):
+        PerceptionConfig(hard_shadow_m=-0.01)
 
 
 def test_robust_beats_baseline_on_flying_pixels():

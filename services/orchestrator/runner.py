@@ -201,11 +201,14 @@ class Runner:
     def _on_liveliness(self, service: str, up: bool) -> None:
         if service not in self.cfg.required:
             return
+        watcher = getattr(self, "_watcher", None)
+        if watcher is None:  # called back while the watcher is being built: run() waits for the services
+            return
         t = time.monotonic()
         if not up:
             log.warning("service %s is gone", service)
             self.events.put(fsm.ServiceLost(service=service, t_s=t))
-        elif all(self._watcher.is_alive(r) for r in self.cfg.required):
+        elif all(watcher.is_alive(r) for r in self.cfg.required):
             self.events.put(fsm.ServicesReady(t_s=t))
 
     def _on_command(self, cmd: OrchestratorCommand) -> OrchestratorReply:

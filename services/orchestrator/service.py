@@ -46,9 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
                    f"{len(DEFAULT_VIEW_OFFSETS_RAD)} built in")
     p.add_argument("--view-offsets", default=None,
                    help="explicit observation poses as joint offsets from the start pose: 'a,b,c,d,e,f;...' (rad)")
-    p.add_argument("--survey", action="store_true",
-                   help="look from every view before the first pick, then harvest from view 0 (with the planner's "
-                   "--scene-memory accumulate the first picks are planned in the map of all views)")
+    p.add_argument("--survey", action=argparse.BooleanOptionalAction, default=True,
+                   help="look from every view before the first pick, then harvest from view 0, so that (with the "
+                   "planner's --scene-memory accumulate) even the first picks are planned in the map of all views "
+                   "(default on; --no-survey picks what view 0 shows first, then moves on)")
     p.add_argument("--speed-scale", type=float, default=0.8)
     p.add_argument("--planner", default="RRTConnect")
     p.add_argument("--plan-timeout-s", type=float, default=2.0)

@@ -52,12 +52,20 @@ class PerceptionConfig:
     # 6+ pixels beyond 0.5 m, so the cloud barely changes); wires, branches and apples: every pixel
     soft_pixel_stride: int = 2
     camera_clouds: bool = False  # also keep per-class clouds in the optical frame
+    # a camera sees only the front surface of a branch: each branch point is also extruded this far
+    # along its viewing ray (in steps of ``hard_shadow_step_m``), so the planner gets the branch's body
+    # and not a paper-thin shell (0 = off, the thesis). Wires (2 mm) and apples are not extruded.
+    hard_shadow_m: float = 0.02
+    hard_shadow_step_m: float = 0.01
     # clouds to build; the background (sky, grass, far trees) is left out by default as in the
     # thesis (the planner ignores it; the label image still carries it)
     cloud_classes: tuple[PixelClass, ...] = (PixelClass.LEAVES, PixelClass.APPLE, PixelClass.BRANCH,
                                              PixelClass.METAL_WIRE)
 
     def __post_init__(self) -> None:
+        if not (self.hard_shadow_m >= 0 and self.hard_shadow_step_m > 0):
+            raise ValueError(f"hard_shadow_m must be >= 0 and hard_shadow_step_m > 0, got {self.hard_shadow_m}, "
+                             f"{self.hard_shadow_step_m}")
         if self.method not in ap.METHODS:
             raise ValueError(f"method must be one of {ap.METHODS}, got {self.method!r}")
         if self.queue_order not in ap.QUEUE_ORDERS:
@@ -143,6 +151,24 @@ def validate_frame(frame: RgbdFrame, seg: Segmentation | None = None) -> np.ndar
 
 # --------------------------------------------------------------------------- the pipeline
 
+def extrude_along_rays(xyz_cam: np.ndarray, group: np.ndarray, group_id: int, depth_m: float,
+                       step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Append copies of the points of ``group_id`` pushed back along their viewing rays (optical
+    frame: the ray of a point is its own direction from the camera origin) by ``step_m``, 2 ``step_m``,
+    ... up to ``depth_m``. Returns the points and groups with the copies after the originals."""
+    n_steps = int(np.floor(depth_m / step_m + 1e-9)) if depth_m > 0 else 0
+    sel = np.flatnonzero(group == group_id)
+    if n_steps == 0 or sel.size == 0:
+        return xyz_cam, group
+    p = xyz_cam[sel].astype(np.float32)
+    rng_m = np.linalg.norm(p, axis=1, keepdims=True)
+    unit = p / np.maximum(rng_m, np.float32(1e-6))
+    extra = [p + unit * np.float32(step_m * k) for k in range(1, n_steps + 1)]
+    xyz = np.concatenate([xyz_cam.astype(np.float32, copy=False), *extra])
+    grp = np.concatenate([group, np.full(sel.size * n_steps, group_id, dtype=group.dtype)])
+    return xyz, grp
+
+
 @lru_cache(maxsize=4)
 def _stride_grid(h: int, w: int, stride: int) -> np.ndarray:
     g = np.zeros((h, w), dtype=bool)
@@ -216,11 +242,13 @@ def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig 
         group[am.flat_indices()] = n_base + k
     xyz_cam, idx = deproject_depth(frame.depth, frame.depth_scale_m, (group >= 0).reshape(h, w), intr, cfg.depth)
     grp = group[idx]
-    xyz_world = xyz_cam @ t_world_cam[:3, :3].T.astype(np.float32) + t_world_cam[:3, 3].astype(np.float32)
+    xyz_cloud, grp_cloud = extrude_along_rays(xyz_cam, grp, int(PixelClass.BRANCH), cfg.hard_shadow_m,
+                                              cfg.hard_shadow_step_m)
+    xyz_world = xyz_cloud @ t_world_cam[:3, :3].T.astype(np.float32) + t_world_cam[:3, 3].astype(np.float32)
     t2 = time.perf_counter()
 
     # ---- per-class clouds, voxel-downsampled in world (camera clouds: the same voxels mapped back)
-    vox = voxel_downsample(xyz_world, cfg.voxel_m, grp)
+    vox = voxel_downsample(xyz_world, cfg.voxel_m, grp_cloud)
     inst_of_group = np.array([-1] * n_base + [am.instance_id for am in masks.apples], dtype=np.int64)
     cls_of_group = np.array(list(range(n_base)) + [int(PixelClass.APPLE)] * len(masks.apples), dtype=np.int64)
     v_cls = cls_of_group[vox.group]

@@ -306,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--erosion-px", type=int, default=PerceptionConfig.apple_erosion_px,
                    help="apple mask erosion in pixels")
     p.add_argument("--voxel-m", type=float, default=PerceptionConfig.voxel_m, help="cloud voxel size (0 = none)")
+    p.add_argument("--hard-shadow-m", type=float, default=PerceptionConfig.hard_shadow_m,
+                   help="extrude each branch point this far behind its visible surface, along the ray (0 = off)")
     p.add_argument("--background-cloud", action="store_true", help="also build and publish the background cloud")
     pl = ap.PlausibilityConfig()
     p.add_argument("--no-plausibility", action="store_true", help="queue every fitted apple (no plausibility check)")
@@ -336,7 +338,8 @@ def main(argv: list[str] | None = None) -> int:
                                              min_confidence=args.plausible_min_confidence,
                                              max_rms_m=1e-3 * args.plausible_max_rms_mm)
         config = PerceptionConfig(apple_erosion_px=args.erosion_px, voxel_m=args.voxel_m, method=args.method,
-                                  queue_order=args.queue_order, cloud_classes=classes, plausibility=plausibility)
+                                  queue_order=args.queue_order, cloud_classes=classes, plausibility=plausibility,
+                                  hard_shadow_m=args.hard_shadow_m)
     except ValueError as exc:
         parser.error(str(exc))
     segment = None
