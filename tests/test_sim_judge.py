@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pomona.sim  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
@@ -11,21 +10,13 @@ import pytest
 from pomona.common import frames
 from pomona.common import robot_description as rd
 from pomona.common.ik import IkProblem, IkSolver
-from pomona.common.messages import ARM_JOINT_NAMES, JointTrajectory
+from pomona.common.messages import JointTrajectory
 from pomona.sim import judge
 from pomona.sim.generate import generate_scene
 from pomona.sim.reachability import ReachabilityChecker
 from pomona.sim.scene import Apple, BranchSegment, Leaf, Scene, Wire, load_scene
 from pomona.sim.world import World
-
-SIMPLE = Path(__file__).parent / "data" / "sim_simple_row.json"
-
-
-def traj(qs: list[np.ndarray], duration_s: float = 1.0) -> JointTrajectory:
-    q = np.asarray(qs, float)
-    n = len(q)
-    return JointTrajectory("test", list(ARM_JOINT_NAMES), np.linspace(0.0, duration_s, n), q, np.zeros_like(q),
-                           np.zeros_like(q))
+from sim_scenes import SIMPLE, empty, joint1_sweep, traj
 
 
 @pytest.fixture(scope="module")
@@ -33,22 +24,10 @@ def simple() -> Scene:
     return load_scene(SIMPLE)
 
 
-def empty(scene: Scene, **objects) -> Scene:
-    base = {"poles": [], "wires": [], "branches": [], "leaves": [], "apples": []}
-    return dataclasses.replace(scene, **{**base, **objects})
-
-
 @pytest.fixture(scope="module")
 def sweep(simple):
     """A joint_1 swing from the start pose, and tool positions along it."""
-    w = World(empty(simple))
-    q0 = w.q_rad
-    q1 = q0 + np.array([1.0, 0, 0, 0, 0, 0])
-    tool = []
-    for a in np.linspace(0, 1, 11):
-        w.set_arm(q0 + a * (q1 - q0))
-        tool.append(w.world_from_tool()[:3, 3].copy())
-    return q0, q1, np.array(tool)
+    return joint1_sweep(simple)
 
 
 def test_motion_through_branch_is_hard(simple, sweep):

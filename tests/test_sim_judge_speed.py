@@ -13,7 +13,6 @@ sub-step checked with full kinematics): the same contacts, and each shortcut che
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -25,19 +24,7 @@ from pomona.sim import judge
 from pomona.sim.generate import generate_scene
 from pomona.sim.scene import Apple, BranchSegment, Leaf, Scene, Wire, load_scene
 from pomona.sim.world import World
-
-SIMPLE = Path(__file__).parent / "data" / "sim_simple_row.json"
-
-
-def traj(qs, duration_s: float = 1.0, label: str = "test") -> JointTrajectory:
-    q = np.asarray(qs, float)
-    return JointTrajectory(label, list(ARM_JOINT_NAMES), np.linspace(0.0, duration_s, len(q)), q, np.zeros_like(q),
-                           np.zeros_like(q))
-
-
-def empty(scene: Scene, **objects) -> Scene:
-    base = {"poles": [], "wires": [], "branches": [], "leaves": [], "apples": []}
-    return dataclasses.replace(scene, **{**base, **objects})
+from sim_scenes import SIMPLE, empty, joint1_sweep, traj
 
 
 @pytest.fixture(scope="module")
@@ -253,14 +240,8 @@ def test_travel_bound_holds(orchard):
 
 @pytest.fixture(scope="module")
 def sweep(simple):
-    w = World(empty(simple))
-    q0 = w.q_rad
-    q1 = q0 + np.array([1.0, 0, 0, 0, 0, 0])
-    tool = []
-    for a in np.linspace(0, 1, 11):
-        w.set_arm(q0 + a * (q1 - q0))
-        tool.append(w.world_from_tool()[:3, 3].copy())
-    return q0, q1, np.array(tool)
+    """A joint_1 swing from the start pose, and tool positions along it."""
+    return joint1_sweep(simple)
 
 
 def test_branch_wire_leaves_same_contacts(simple, sweep):
