@@ -220,3 +220,9 @@ def test_planner_refuses_a_bad_memory_config():
     proc = subprocess.run([sys.executable, "-m", "pomona.services.planner.service", "--robot-id", "x",
                            "--memory-max-updates", "0"], capture_output=True, text=True, timeout=60)
     assert proc.returncode != 0 and "max_updates must be >= 1" in proc.stderr
+
+
+def test_planner_refuses_a_line_margin_above_the_main_margin():
+    proc = subprocess.run([sys.executable, "-m", "pomona.services.planner.service", "--robot-id", "tbadpad",
+                           "--pad-m", "0.008", "--line-pad-m", "0.01"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0 and "--line-pad-m must be in (0, --pad-m = 0.008]" in proc.stderr

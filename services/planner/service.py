@@ -45,6 +45,7 @@ from pomona.common.transport import (
     serve,
     subscribe,
 )
+from pomona.services.planner.checker import CheckerConfig
 from pomona.services.planner.core import PlanFailure, Planner, PlannerConfig, build_problem
 from pomona.services.planner.scene import (
     SCENE_MEMORY_POLICIES,
@@ -184,6 +185,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scene updates kept in the fused map (older ones are forgotten)")
     p.add_argument("--memory-max-age-s", type=float, default=MemoryConfig.max_age_s,
                    help="forget updates stamped this long before the newest (s)")
+    p.add_argument("--pad-m", type=float, default=CheckerConfig.pad_m,
+                   help="security margin of every robot-obstacle check (m)")
+    p.add_argument("--line-pad-m", type=float, default=PlannerConfig.line_pad_m,
+                   help="margin of the second, denser check of an approach/retreat line the padded check refused "
+                   "(m; set it to --pad-m to turn that second chance off)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
 
@@ -207,11 +213,15 @@ def main(argv: list[str] | None = None) -> int:
                                      max_age_s=args.memory_max_age_s)
     except ValueError as exc:
         raise SystemExit(f"pomona planner: {exc}") from None
+    if not (0 < args.line_pad_m <= args.pad_m):
+        raise SystemExit(f"pomona planner: --line-pad-m must be in (0, --pad-m = {args.pad_m}], got {args.line_pad_m}")
+    planner_config = PlannerConfig(line_pad_m=args.line_pad_m,
+                                   checker=CheckerConfig(pad_m=args.pad_m, self_pad_m=args.pad_m))
     session = open_session(cfg)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    service = PlannerService(session, ks, scene_config, PlannerConfig(), memory_config)
+    service = PlannerService(session, ks, scene_config, planner_config, memory_config)
     log.info("answering %s", ks.planner_plan)
     try:
         while not stop.is_set():
