@@ -265,3 +265,12 @@ def test_oracle_with_the_twins_frame_needs_no_camera(session):
             assert sources.captures == 0  # the frame came with the twin's labels
     finally:
         sources.close()
+
+
+def test_the_plausibility_check_is_on_with_the_model_and_off_with_the_oracle_unless_asked():
+    from pomona.services.perception.service import build_parser, plausibility_check_on
+
+    for argv, mode, want in (([], "model", True), ([], "oracle", False), (["--plausibility"], "oracle", True),
+                             (["--no-plausibility"], "model", False)):
+        args = build_parser().parse_args(["--mode", mode, *argv])
+        assert plausibility_check_on(args.mode, args.plausibility) is want, (argv, mode)

@@ -288,6 +288,12 @@ def _thresholds(items: list[str] | None) -> dict[str, float] | None:
     return out
 
 
+def plausibility_check_on(mode: str, flag: bool | None) -> bool:
+    """Whether implausible apple fits are kept out of the queue: as asked, else on with the model and
+    off in oracle mode (exact labels: the check guards against segmentation errors)."""
+    return flag if flag is not None else mode == "model"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = service_parser(SERVICE, __doc__.split("\n\n")[0])
     p.add_argument("--mode", choices=MODES, default="model",
@@ -310,7 +316,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="extrude each branch point this far behind its visible surface, along the ray (0 = off)")
     p.add_argument("--background-cloud", action="store_true", help="also build and publish the background cloud")
     pl = ap.PlausibilityConfig()
-    p.add_argument("--no-plausibility", action="store_true", help="queue every fitted apple (no plausibility check)")
+    p.add_argument("--plausibility", action=argparse.BooleanOptionalAction, default=None,
+                   help="keep implausible apple fits out of the queue (default: on with the model; off in oracle "
+                   "mode, whose masks are the twin's exact labels: the check guards against segmentation errors "
+                   "and would drop true, partly hidden apples)")
     p.add_argument("--plausible-min-points", type=int, default=pl.min_points,
                    help="valid-depth points an apple needs to be queued")
     p.add_argument("--plausible-min-confidence", type=float, default=pl.min_confidence,
@@ -334,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.background_cloud:
         classes = (*classes, PixelClass.BACKGROUND)
     try:
-        plausibility = ap.PlausibilityConfig(enabled=not args.no_plausibility, min_points=args.plausible_min_points,
+        check = plausibility_check_on(args.mode, args.plausibility)
+        plausibility = ap.PlausibilityConfig(enabled=check, min_points=args.plausible_min_points,
                                              min_confidence=args.plausible_min_confidence,
                                              max_rms_m=1e-3 * args.plausible_max_rms_mm)
         config = PerceptionConfig(apple_erosion_px=args.erosion_px, voxel_m=args.voxel_m, method=args.method,
