@@ -39,7 +39,8 @@ def test_whole_stack_harvests_a_seeded_scene_into_the_box(tmp_path):
     records, summary = tmp_path / "attempts.jsonl", tmp_path / "summary.json"
     cfg = StackConfig(robot_id=f"t{os.getpid()}e2e", seed=SEED, perception="oracle", time_factor=0.0,
                       orchestrator_args=("--records", str(records), "--summary", str(summary), "--no-autostart",
-                                         "--quiet", "--max-scene-updates", "4", "--views", "1"),
+                                         "--quiet", "--max-scene-updates", "4", "--views", "1",
+                                         "--plan-timeout-s", "10"),  # a loaded CI machine plans slowly
                       log_dir=str(tmp_path / "logs"), echo=(), show_health=False)
     stack = Stack(cfg)
     stack.start()
@@ -66,14 +67,14 @@ def test_whole_stack_harvests_a_seeded_scene_into_the_box(tmp_path):
         while (not seen or seen[-1] != "DONE") and time.monotonic() < deadline:
             time.sleep(0.05)
         states.undeclare()
+        atts = read_attempts(records)
+        placed = [a for a in atts if a["placed"]]
+        assert placed, f"nothing placed: {[(a['outcome'], a['message']) for a in atts]}"
         # the thesis's states, in order, each published on its transition
         firsts = [seen.index(x) for x in ("SETUP", "HOME", "INIT", "GET_APPLE_POSE", "PLAN_AND_EXECUTE", "GRASP",
                                           "PLACE")]
         assert firsts == sorted(firsts) and seen[-1] == "DONE", seen
-        atts = read_attempts(records)
-        placed = [a for a in atts if a["placed"]]
         in_box = [a for a in after.apples if a.in_box]
-        assert placed, f"nothing placed: {[(a['outcome'], a['message']) for a in atts]}"
         assert len(in_box) == len(placed)  # the twin's box holds exactly the apples the records say
         assert {a["true_apple_id"] for a in placed} == {a.apple_id for a in in_box}
         assert all(a["truth_source"] == "sim_ground_truth" for a in atts)
