@@ -59,6 +59,7 @@ from pomona.services.planner.scene import (
 )
 
 log = logging.getLogger("pomona.planner")
+APPLE_WAIT_S = 1.5  # how long a request may wait for the apple it names to reach the planning scene
 
 
 class PlannerService:
@@ -135,8 +136,19 @@ class PlannerService:
                     prep_ms += planner.prepare([aid])
             log.debug("scene seq %d: checkers prepared in %.0f ms", scene.cloud_seq, prep_ms)
 
+    def _wait_for_apple(self, req: PlanRequest) -> None:
+        """An apple named by a request may be in an apple list still in flight or in a scene still being
+        built (the orchestrator hears perception's reply before the planner has its apple list): wait a
+        little for it before the request is judged against the current scene."""
+        if req.target_kind != "apple":
+            return
+        deadline = time.monotonic() + min(APPLE_WAIT_S, max(req.timeout_s, 0.0))
+        while req.apple_id not in self.planner.scene.apples and time.monotonic() < deadline:
+            time.sleep(0.02)
+
     def handle(self, req: PlanRequest) -> PlanReply:
         t0 = time.perf_counter()
+        self._wait_for_apple(req)
         with self._plan_lock:
             planner = self.planner
             try:
