@@ -142,10 +142,7 @@ class Planner:
         ``pad_m``, that padding (and a validator margin of a third of it) instead of the configured one."""
         key = (target, held_r, cluster_soft, pad_m)
         if key not in self._checkers:
-            over: dict[str, float] = {"attached_radius_m": held_r}
-            if pad_m is not None:
-                over.update(pad_m=pad_m, validator_margin_m=min(self.config.checker.validator_margin_m, pad_m / 3))
-            cfg = CheckerConfig(**{**self.config.checker.__dict__, **over})
+            cfg = self._checker_config(held_r, pad_m)
             soft = self.cluster_mates(target) if (cluster_soft and target is not None) else ()
             self._checkers[key] = CollisionChecker(self.scene, target, cfg, soft)
         return self._checkers[key]
@@ -182,14 +179,20 @@ class Planner:
     def check_time_s(self) -> float:
         return sum(c.check_time_s for c in (*self._checkers.values(), *self._relaxed.values()))
 
+    def _checker_config(self, held_r: float, pad_m: float | None) -> CheckerConfig:
+        """The configured checker settings with a held apple of ``held_r``; with ``pad_m``, that padding
+        (and a validator margin of at most a third of it)."""
+        over: dict[str, float] = {"attached_radius_m": held_r}
+        if pad_m is not None:
+            over.update(pad_m=pad_m, validator_margin_m=min(self.config.checker.validator_margin_m, pad_m / 3))
+        return CheckerConfig(**{**self.config.checker.__dict__, **over})
+
     def relaxed_checker(self, target: int | None, held_r: float) -> CollisionChecker:
         """Every apple soft (left out) and the padding cut to ``escape_pad_m``: for stepping out of a
         start that collides only with apples or within the padding (see ``PlannerConfig``)."""
         key = (target, held_r)
         if key not in self._relaxed:
-            pad = self.config.escape_pad_m
-            cfg = CheckerConfig(**{**self.config.checker.__dict__, "attached_radius_m": held_r, "pad_m": pad,
-                                   "validator_margin_m": min(self.config.checker.validator_margin_m, pad / 3)})
+            cfg = self._checker_config(held_r, self.config.escape_pad_m)
             soft = tuple(sorted(a for a in self.scene.apples if a != target))
             self._relaxed[key] = CollisionChecker(self.scene, target, cfg, soft)
         return self._relaxed[key]
