@@ -24,6 +24,7 @@ Measured with ``pomona bench ik`` (docs/BENCHMARKS.md): median 0.6–2.6 ms per 
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -86,6 +87,15 @@ class IkProblem:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise IkError(f"{name}: expected an int >= 1, got {v!r}")
+
+    def moved_to(self, position_m: object) -> IkProblem:
+        """The same problem with the target moved to ``position_m`` (base_link), orientation kept: for
+        tracking a line, without re-validating the rotation (only the new position is checked)."""
+        T = self.T_base_target.copy()
+        T[:3, 3] = frames.as_vector3(position_m, "position_m")
+        out = copy.copy(self)
+        object.__setattr__(out, "T_base_target", T)
+        return out
 
     @classmethod
     def from_world(cls, T_world_target: object, T_world_base: object, **kwargs: object) -> IkProblem:

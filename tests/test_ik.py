@@ -185,3 +185,19 @@ def test_solve_all_distinct_branches(robot: Gen3Lite, solver: IkSolver) -> None:
         for b in sols[i + 1:]:
             assert np.max(np.abs(a.q - b.q)) > 0.1
     assert solver.solve_all(IkProblem(fr.make_transform(None, [2.0, 0.0, 0.0]))) == []
+
+
+def test_moved_problem_keeps_orientation_and_checks_the_position(robot: Gen3Lite, solver: IkSolver) -> None:
+    base = IkProblem.from_position_and_axis([0.35, 0.05, 0.35], [1.0, 0.0, 0.0], position_tol_m=1e-4)
+    moved = base.moved_to([0.37, 0.05, 0.33])
+    np.testing.assert_array_equal(moved.T_base_target[:3, :3], base.T_base_target[:3, :3])
+    np.testing.assert_array_equal(moved.T_base_target[:3, 3], [0.37, 0.05, 0.33])
+    np.testing.assert_array_equal(base.T_base_target[:3, 3], [0.35, 0.05, 0.35])  # the original is untouched
+    assert (moved.mode, moved.position_tol_m, moved.max_seeds) == (base.mode, base.position_tol_m, base.max_seeds)
+    r = solver.solve(moved, seeds=[np.zeros(6)])
+    fresh = solver.solve(IkProblem.from_position_and_axis([0.37, 0.05, 0.33], [1.0, 0.0, 0.0], position_tol_m=1e-4),
+                         seeds=[np.zeros(6)])
+    assert r.success and fresh.success
+    np.testing.assert_allclose(r.q, fresh.q, atol=1e-12)
+    with pytest.raises(ValueError, match="position_m"):
+        base.moved_to([0.3, float("nan"), 0.3])

@@ -8,14 +8,14 @@ import itertools
 
 import numpy as np
 import pytest
-from pomona.bench import planner as bench
+from planner_scenes import oracle_scene
 from pomona.common import frames
 from pomona.common import robot as robot_lib
 from pomona.common.messages import AppleDetection, AppleList, PlanError, PlanRequest
 from pomona.services.planner import timing
 from pomona.services.planner.core import PlanFailure, Planner, PlannerConfig, box_opening, build_problem
 from pomona.services.planner.scene import build_scene
-from pomona.sim.generate import START_JOINTS_RAD, generate_scene
+from pomona.sim.generate import START_JOINTS_RAD
 
 SEED = 1010
 AID = 9  # reachable and planned with a direct edge in this scene
@@ -24,9 +24,7 @@ Q_START = np.array(START_JOINTS_RAD)
 
 @pytest.fixture(scope="module")
 def world():
-    sc = generate_scene(SEED)
-    clouds, apples = bench.oracle_perception(sc)
-    ps = build_scene(bench.scene_config_for(sc), clouds, apples)
+    sc, clouds, apples, ps = oracle_scene(SEED)
     planner = Planner(ps)
     res = planner.solve(build_problem(PlanRequest("h", Q_START, "apple", apple_id=AID, timeout_s=30.0), ps,
                                       planner.config))

@@ -7,6 +7,7 @@ import itertools
 
 import numpy as np
 import pytest
+from planner_scenes import oracle_scene
 from pomona.bench import planner as bench
 from pomona.common import robot as robot_lib
 from pomona.common import robot_description as rd
@@ -14,8 +15,8 @@ from pomona.common.messages import ARM_JOINT_NAMES, PlanError, PlanRequest
 from pomona.services.planner import robot_model, timing
 from pomona.services.planner.core import PlanFailure, Planner, PlannerConfig, build_problem
 from pomona.services.planner.scene import build_scene, voxelize
-from pomona.services.planner.validator import TrajectoryValidator, link_poses
-from pomona.sim.generate import START_JOINTS_RAD, generate_scene
+from pomona.services.planner.validator import TrajectoryValidator, aabb_overlaps, link_poses
+from pomona.sim.generate import START_JOINTS_RAD
 
 SEED = 1010  # a held-out benchmark scene with reachable apples (the twin says 0, 1, 4, 5, 7, 9, ...)
 Q_START = np.array(START_JOINTS_RAD)
@@ -23,9 +24,7 @@ Q_START = np.array(START_JOINTS_RAD)
 
 @pytest.fixture(scope="module")
 def world():
-    sc = generate_scene(SEED)
-    clouds, apples = bench.oracle_perception(sc)
-    ps = build_scene(bench.scene_config_for(sc), clouds, apples)
+    sc, _, _, ps = oracle_scene(SEED)
     return sc, ps
 
 
@@ -97,6 +96,43 @@ def test_checker_agrees_with_independent_validator(world):
             n_hit += 1
             assert c
     assert n_free > 30 and n_hit > 10  # both outcomes are exercised
+
+
+@pytest.mark.parametrize("block", [1, 7, 32, 1000])
+def test_blocked_aabb_overlaps_match_the_full_matrix(block):
+    """The validator's blocked broad phase returns exactly np.nonzero of the full overlap matrix."""
+    rng = np.random.default_rng(11)
+    c = np.cumsum(rng.normal(0, 0.02, (203, 3)), axis=0)  # a swept shape: consecutive boxes are close
+    lo, hi = c - 0.05, c + 0.05
+    pc = rng.uniform(c.min(0), c.max(0), (40, 3))
+    plo, phi = pc - rng.uniform(0.01, 0.1, (40, 3)), pc + rng.uniform(0.01, 0.1, (40, 3))
+    ok = rng.random(40) > 0.3
+    full = np.all(lo[:, None] <= phi[None], axis=2) & np.all(hi[:, None] >= plo[None], axis=2)
+    for mask in (None, ok):
+        want = np.nonzero(full if mask is None else full & mask[None])
+        got = aabb_overlaps(lo, hi, plo, phi, mask, block=block)
+        assert len(want[0]) > 20
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+
+
+def test_checker_with_other_padding_shares_obstacles_and_matches_a_fresh_build(world):
+    """``with_config`` (shared octrees, new margins) gives the verdicts of a checker built from scratch."""
+    _, ps = world
+    planner = Planner(ps)
+    base = planner.checker(0, cluster_soft=True)
+    shared = planner.checker(0, cluster_soft=True, pad_m=0.003)
+    fresh_cfg = dataclasses.replace(base.config, pad_m=0.003, validator_margin_m=0.001)
+    fresh = type(base)(ps, 0, fresh_cfg, base.soft_apple_ids)
+    assert shared.config == fresh_cfg and shared.geom_model is base.geom_model
+    rng = np.random.default_rng(5)
+    qs = rng.uniform(rd.lower_limits_rad(), rd.upper_limits_rad(), (300, 6))
+    a = [shared.in_collision(q) for q in qs]
+    assert a == [fresh.in_collision(q) for q in qs]
+    assert 30 < sum(a) < 270
+    assert sum(base.in_collision(q) for q in qs) >= sum(a)  # more padding: never fewer hits
+    with pytest.raises(ValueError, match="attached_radius_m"):
+        base.with_config(dataclasses.replace(base.config, attached_radius_m=0.04))
 
 
 @pytest.mark.parametrize("kind", ["linear", "toppra"])

@@ -15,8 +15,9 @@ def straight_line(solver: IkSolver, q_from: np.ndarray, start: IkTarget, end: Ik
     d = end.position_base_m - start.position_base_m
     n = max(2, int(np.ceil(np.linalg.norm(d) / step_m)) + 1)
     qs = [np.asarray(q_from, float)]
+    problem = solver.problem(IkTarget(end.position_base_m, end.approach_base), 1, max_iter=20)
     for t in np.linspace(0.0, 1.0, n)[1:]:
-        q = solver.solve(IkTarget(start.position_base_m + t * d, end.approach_base), qs[-1], max_iter=20)
+        q = solver.solve_problem(problem.moved_to(start.position_base_m + t * d), qs[-1])
         if q is None or np.max(np.abs(q - qs[-1])) > max_joint_step_rad:
             return None
         qs.append(q)

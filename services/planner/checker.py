@@ -76,15 +76,25 @@ class CollisionChecker:
         env_ids: list[tuple[int, bool]] = []  # (geometry id, is_platform)
         res = scene.config.resolution_m
         clear = scene.config.held_clear_margin_m if self.config.attached_radius_m > 0 else None
-        voxels = scene.hard_voxels_excluding(target_apple_id, clear)
-        self.n_voxels = int(voxels.shape[0])
-        if self.n_voxels:
-            octree = coal.makeOctree(np.ascontiguousarray(voxels, dtype=np.float64), res)
+        # the octrees are shared between the checkers of one scene (a held-apple checker reuses the
+        # apples' octree of its target's checker): the scene's cache, keyed by what was left out
+        trees = scene.cache.setdefault("checker_octrees", {})
+        hard_key = ("hard", target_apple_id, clear)
+        if hard_key not in trees:
+            voxels = scene.hard_voxels_excluding(target_apple_id, clear)
+            trees[hard_key] = (int(voxels.shape[0]), coal.makeOctree(np.ascontiguousarray(voxels, dtype=np.float64), res)
+                               if voxels.shape[0] else None)
+        self.n_voxels, octree = trees[hard_key]
+        if octree is not None:
             env_ids.append((gm.addGeometryObject(pin.GeometryObject("hard_voxels", 0, pin.SE3.Identity(), octree)),
                             False))
-        apple_voxels = apple_occupancy(scene, (target_apple_id, *soft_apple_ids))
-        if apple_voxels.shape[0]:
-            octree = coal.makeOctree(np.ascontiguousarray(apple_voxels), scene.config.apple_resolution_m)
+        apple_key = ("apples", tuple(sorted({target_apple_id, *soft_apple_ids}, key=lambda a: (a is None, a or 0))))
+        if apple_key not in trees:
+            apple_voxels = apple_occupancy(scene, (target_apple_id, *soft_apple_ids))
+            trees[apple_key] = (coal.makeOctree(np.ascontiguousarray(apple_voxels), scene.config.apple_resolution_m)
+                                if apple_voxels.shape[0] else None)
+        octree = trees[apple_key]
+        if octree is not None:
             env_ids.append((gm.addGeometryObject(pin.GeometryObject("apples", 0, pin.SE3.Identity(), octree)),
                             False))
         mesh = static_cell_mesh(scene)
@@ -103,19 +113,39 @@ class CollisionChecker:
         for a, b in env_pairs + self_pairs:
             gm.addCollisionPair(pin.CollisionPair(a, b))
         self.geom_model = gm
-        self.geom_data = pin.GeometryData(gm)
-        n_env = len(env_pairs)
-        fine = [self.config.pad_m] * n_env + [self.config.self_pad_m] * len(self_pairs)
-        coarse = [self.config.coarse_pad_m] * n_env + [self.config.self_pad_m] * len(self_pairs)
-        for i, m in enumerate(fine):
-            self.geom_data.collisionRequests[i].security_margin = m
-        self.pool = pin.GeometryPool(self.model, gm, 1)
-        self.coarse_pool = pin.GeometryPool(self.model, gm, 1)
-        for i in range(len(fine)):
-            self.pool.getGeometryData(0).collisionRequests[i].security_margin = fine[i]
-            self.coarse_pool.getGeometryData(0).collisionRequests[i].security_margin = coarse[i]
+        self.n_env_pairs = len(env_pairs)
+        self._set_margins()
         self.n_checks = 0
         self.check_time_s = 0.0  # time spent inside coal/pinocchio calls
+
+    def _set_margins(self) -> None:
+        """Per-pair security margins (fine and coarse) in fresh geometry data and pools."""
+        n_env, n_all = self.n_env_pairs, len(self.geom_model.collisionPairs)
+        fine = [self.config.pad_m] * n_env + [self.config.self_pad_m] * (n_all - n_env)
+        coarse = [self.config.coarse_pad_m] * n_env + [self.config.self_pad_m] * (n_all - n_env)
+        self.geom_data = pin.GeometryData(self.geom_model)
+        for i, m in enumerate(fine):
+            self.geom_data.collisionRequests[i].security_margin = m
+        self.pool = pin.GeometryPool(self.model, self.geom_model, 1)
+        self.coarse_pool = pin.GeometryPool(self.model, self.geom_model, 1)
+        for i in range(n_all):
+            self.pool.getGeometryData(0).collisionRequests[i].security_margin = fine[i]
+            self.coarse_pool.getGeometryData(0).collisionRequests[i].security_margin = coarse[i]
+
+    def with_config(self, config: CheckerConfig) -> CollisionChecker:
+        """The same obstacles and robot (shared, not rebuilt: about 0.3 ms instead of 15-20 ms) with other
+        margins and edge steps. ``config.attached_radius_m`` must match: the held apple is geometry."""
+        if config.attached_radius_m != self.config.attached_radius_m:
+            raise ValueError(f"with_config: attached_radius_m must stay {self.config.attached_radius_m} "
+                             f"(got {config.attached_radius_m}); build a new checker for another held apple")
+        other = object.__new__(CollisionChecker)
+        other.__dict__.update(self.__dict__)
+        other.config = config
+        other.data = self.model.createData()
+        other._set_margins()
+        other.n_checks = 0
+        other.check_time_s = 0.0
+        return other
 
     # ---------------------------------------------------------------- configurations
     @staticmethod
@@ -199,7 +229,14 @@ class CollisionChecker:
             need = near > (cfg.coarse_step_m - cfg.step_m) / 2.0
         else:
             need = np.ones(len(uf), dtype=bool)
-        return self.batch_free(qf[need]) if need.any() else True
+        if not need.any():
+            return True
+        # nearest a coarse hit first: the batch stops at the first collision, and a colliding edge
+        # collides there (the verdict does not depend on the order)
+        hit_u = uc[hit_c]
+        j = np.clip(np.searchsorted(hit_u, uf[need]), 1, len(hit_u)) - 1
+        gap = np.minimum(np.abs(uf[need] - hit_u[j]), np.abs(uf[need] - hit_u[np.minimum(j + 1, len(hit_u) - 1)]))
+        return self.batch_free(qf[need][np.argsort(gap, kind="stable")])
 
     def edge_free(self, qa: np.ndarray, qb: np.ndarray) -> bool:
         """Is the straight joint-space edge qa -> qb free (both ends included)?"""

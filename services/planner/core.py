@@ -143,8 +143,11 @@ class Planner:
         key = (target, held_r, cluster_soft, pad_m)
         if key not in self._checkers:
             cfg = self._checker_config(held_r, pad_m)
-            soft = self.cluster_mates(target) if (cluster_soft and target is not None) else ()
-            self._checkers[key] = CollisionChecker(self.scene, target, cfg, soft)
+            if pad_m is not None:  # same obstacles as the configured padding's checker: share them
+                self._checkers[key] = self.checker(target, held_r, cluster_soft).with_config(cfg)
+            else:
+                soft = self.cluster_mates(target) if (cluster_soft and target is not None) else ()
+                self._checkers[key] = CollisionChecker(self.scene, target, cfg, soft)
         return self._checkers[key]
 
     def validator(self, target: int | None, held_r: float = 0.0, soft: tuple[int, ...] = ()) -> TrajectoryValidator:
@@ -501,10 +504,13 @@ class Planner:
             sols.sort(key=lambda q: timing.edge_duration_s(q0, q, req.speed_scale)
                       + cfg.leaf_weight_s * leaf_cost(self.scene, q[None, :])
                       + (0.0 if any(q is l_ for l_ in level) else cfg.free_roll_penalty_s))
-            # (pre-grasp, approach line, its checker, the retreat's), fastest first
+            # (pre-grasp, approach line, its checker, the retreat's), fastest first; the first one whose
+            # direct edge from the start is free ends the search (the same pick as checking the direct
+            # edges of the first three valid ones, with fewer checks)
             valid: list[tuple[np.ndarray, np.ndarray, CollisionChecker, CollisionChecker]] = []
+            direct: list[int] = []
             for q_pre in sols:
-                if len(valid) == 3:
+                if len(valid) == 3 or direct:
                     break
                 if chk.in_collision(q_pre):
                     n_coll += 1
@@ -512,7 +518,7 @@ class Planner:
                 line = straight_line(self.ik, q_pre, pre, grasp)
                 if line is None:
                     continue
-                a_chk = _first_free(line, line_chk, line_fine)
+                a_chk = _first_free(line[::-1], line_chk, line_fine)  # apple end first: most hits are there
                 if a_chk is None:
                     n_coll += 1
                     info["approach_collides"] = info.get("approach_collides", 0) + 1
@@ -523,8 +529,9 @@ class Planner:
                     info["retreat_collides"] = info.get("retreat_collides", 0) + 1
                     continue
                 valid.append((q_pre, line, a_chk, r_chk))
+                if cfg.direct_first and chk.edge_free(q0, q_pre):
+                    direct.append(len(valid) - 1)
             # the fastest one reachable by a direct edge, else OMPL to each in turn
-            direct = [k for k, v in enumerate(valid) if cfg.direct_first and chk.edge_free(q0, v[0])]
             for k in direct[:1] or range(len(valid)):
                 q_pre, line, a_chk, r_chk = valid[k]
                 if direct:

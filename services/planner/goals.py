@@ -43,7 +43,11 @@ class IkSolver:
 
     def solve(self, target: IkTarget, seed: np.ndarray, max_iter: int | None = None) -> np.ndarray | None:
         """From one seed only; None if it does not converge."""
-        r = self.solver.solve(self.problem(target, 1, max_iter), [np.asarray(seed, float)], rng=None)
+        return self.solve_problem(self.problem(target, 1, max_iter), seed)
+
+    def solve_problem(self, problem: ik_lib.IkProblem, seed: np.ndarray) -> np.ndarray | None:
+        """A built problem (see ``problem``) from one seed only; None if it does not converge."""
+        r = self.solver.solve(problem, [np.asarray(seed, float)], rng=None)
         return r.q if r.success else None
 
 

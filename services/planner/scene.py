@@ -129,7 +129,9 @@ class PlanningScene:
 
     @property
     def n_soft_voxels(self) -> int:
-        return int(self.soft_grid.sum())
+        if "n_soft_voxels" not in self.cache:  # the grid does not change after the scene is built
+            self.cache["n_soft_voxels"] = int(self.soft_grid.sum())
+        return int(self.cache["n_soft_voxels"])
 
     def hard_voxels_excluding(self, apple_id: int | None, margin_m: float | None = None) -> np.ndarray:
         """Hard voxels, minus those within ``margin_m`` (default ``target_clear_margin_m``) of the apple."""

@@ -125,6 +125,37 @@ def _validator_shapes(attached_radius_m: float) -> list[_Shape]:
     return out
 
 
+def aabb_overlaps(lo: np.ndarray, hi: np.ndarray, prim_lo: np.ndarray, prim_hi: np.ndarray,
+                  prim_ok: np.ndarray | None = None, block: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """(sample i, primitive k) for every overlap of the boxes ``lo[i]..hi[i]`` (n, 3) with
+    ``prim_lo[k]..prim_hi[k]`` (m, 3), in row-major order (by i, then k), as ``np.nonzero`` of the full
+    n x m overlap matrix gives them. Blocks of ``block`` consecutive samples are tested first with their
+    union box, so only primitives near a block are tested sample by sample. ``prim_ok`` (m,) masks out
+    primitives."""
+    n, m = lo.shape[0], prim_lo.shape[0]
+    if n == 0 or m == 0:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    keep = np.arange(m) if prim_ok is None else np.nonzero(prim_ok)[0]
+    nb = -(-n // block)
+    pad = nb * block - n
+    lo_b = np.concatenate([lo, np.repeat(lo[-1:], pad, axis=0)]).reshape(nb, block, 3).min(axis=1)
+    hi_b = np.concatenate([hi, np.repeat(hi[-1:], pad, axis=0)]).reshape(nb, block, 3).max(axis=1)
+    pl, ph = prim_lo[keep], prim_hi[keep]
+    near = np.all(lo_b[:, None, :] <= ph[None], axis=2) & np.all(hi_b[:, None, :] >= pl[None], axis=2)
+    out_i, out_k = [], []
+    for b in np.nonzero(near.any(axis=1))[0]:
+        ks = keep[near[b]]
+        s0, s1 = b * block, min(n, (b + 1) * block)
+        ov = (np.all(lo[s0:s1, None, :] <= prim_hi[ks][None], axis=2)
+              & np.all(hi[s0:s1, None, :] >= prim_lo[ks][None], axis=2))
+        ii, jj = np.nonzero(ov)
+        out_i.append(ii + s0)
+        out_k.append(ks[jj])
+    if not out_i:
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
+    return np.concatenate(out_i), np.concatenate(out_k)
+
+
 class TrajectoryValidator:
     """Built once per (scene, target apple, held apple); checks any number of trajectories.
 
@@ -232,13 +263,9 @@ class TrajectoryValidator:
                         break
             if not len(self.prims):
                 continue
-            lo, hi = c - ext, c + ext
-            overlap = np.all(lo[:, None, :] <= self.prim_hi[None], axis=2) & np.all(hi[:, None, :] >= self.prim_lo[None],
-                                                                                   axis=2)
-            if sh.link in ("base_link", "shoulder_link"):
-                overlap[:, self.prim_cell] = False  # they stand on the platform
+            prim_ok = ~self.prim_cell if sh.link in ("base_link", "shoulder_link") else None  # on the platform
             obj = fcl.CollisionObject(sh.fcl_geom, fcl.Transform())
-            for i, k in zip(*np.nonzero(overlap), strict=True):
+            for i, k in zip(*aabb_overlaps(c - ext, c + ext, self.prim_lo, self.prim_hi, prim_ok), strict=True):
                 obj.setTransform(fcl.Transform(R[i], c[i]))
                 res = fcl.CollisionResult()
                 if fcl.collide(obj, self.prims[k][1], fcl.CollisionRequest(), res):

@@ -1,0 +1,18 @@
+"""Shared helper of the planner tests: a held-out generated scene with oracle perception clouds and
+the planning scene built from them (cached per seed, so test modules share one build)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+from pomona.bench import planner as bench
+from pomona.services.planner.scene import build_scene
+from pomona.sim.generate import generate_scene
+
+
+@lru_cache(maxsize=4)
+def oracle_scene(seed: int):
+    """(generated scene, oracle clouds, oracle apple list, planning scene) for ``seed``."""
+    sc = generate_scene(seed)
+    clouds, apples = bench.oracle_perception(sc)
+    return sc, clouds, apples, build_scene(bench.scene_config_for(sc), clouds, apples)
