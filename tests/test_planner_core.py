@@ -135,6 +135,28 @@ def test_checker_with_other_padding_shares_obstacles_and_matches_a_fresh_build(w
         base.with_config(dataclasses.replace(base.config, attached_radius_m=0.04))
 
 
+def test_partial_shortcut_shortens_a_zigzag_and_keeps_it_free(world):
+    from pomona.services.planner.ompl_planner import partial_shortcut
+
+    _, ps = world
+    chk = Planner(ps).checker(None)
+    goal = Q_START + np.array([0.4, 0.0, 0.0, 0.5, 0.0, 0.0])  # base and wrist turn: a free straight edge
+    assert chk.edge_free(Q_START, goal)
+    t = np.linspace(0.0, 1.0, 7)[:, None]
+    zig = Q_START + t * (goal - Q_START)
+    zig[1:-1:2, 4] += 0.15  # the wrist swings out and back on every other waypoint
+    assert chk.path_free(zig)
+    out = partial_shortcut(chk, zig, np.random.default_rng(0), tries=30)
+    np.testing.assert_array_equal(out[0], zig[0])
+    np.testing.assert_array_equal(out[-1], zig[-1])
+    assert chk.path_free(out)
+
+    def length(p):
+        return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+    assert length(out) < length(zig) - 0.1
+
+
 @pytest.mark.parametrize("kind", ["linear", "toppra"])
 def test_timing_respects_limits(kind):
     rng = np.random.default_rng(4)

@@ -2,8 +2,11 @@
 
 Collision checks go through ``CollisionChecker``: states one by one, motions (edges) as one batched
 call each, sampled by the checker's own Lipschitz bound (OMPL's default resolution is not used; it is
-far too coarse for 2 mm wires). The returned path is always re-checked; a simplified path that fails
-the re-check is dropped for the raw one.
+far too coarse for 2 mm wires). The raw path is shortened by greedy shortcutting between waypoints,
+pulling waypoints taut and a few random shortcuts between points inside edges (OMPL's
+``simplifySolution`` is not used: it cost more time for a similar result). Every edge added is
+checked, the returned path is re-checked as a whole, and a shortened path that fails the re-check is
+dropped for the raw one.
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ def _set(state, q: np.ndarray) -> None:
 
 
 _LOG_SET = False
+PARTIAL_SHORTCUT_TRIES = 8
 
 
 def plan_joint_path(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.ndarray, planner: str = "RRTConnect",
@@ -99,10 +103,12 @@ def plan_joint_path(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.n
         raise PlanningFailed(f"{planner} returned a path that fails the re-check", problem)
     if not simplify:
         return OmplResult(raw, raw, False, False, solve_ms)
-    ss.simplifySolution(min(0.05, timeout_s))
-    p = ss.getSolutionPath()
-    simp = np.array([_to_np(p.getState(k)) for k in range(p.getStateCount())])
-    simp = pull_taut(checker, shortcut(checker, simp))
+    # our own shortening instead of OMPL's simplifySolution: on the 31 harvest queries of seeds 1000-1014
+    # that needed OMPL, simplifySolution + these took a median 1087 ms for a mean 19.58 s of motion, these
+    # alone 743 ms for 19.71 s (docs/BENCHMARKS.md, Planner)
+    simp = partial_shortcut(checker, pull_taut(checker, shortcut(checker, raw)), np.random.default_rng(seed),
+                            PARTIAL_SHORTCUT_TRIES)
+    simp = pull_taut(checker, shortcut(checker, simp))  # the corners the random shortcuts made
     if checker.path_free(simp):
         return OmplResult(simp, raw, True, False, solve_ms)
     return OmplResult(raw, raw, False, True, solve_ms)
@@ -141,3 +147,24 @@ def pull_taut(checker: CollisionChecker, path: np.ndarray, rounds: int = 3,
         if not moved:
             break
     return shortcut(checker, path)
+
+
+def partial_shortcut(checker: CollisionChecker, path: np.ndarray, rng: np.random.Generator, tries: int) -> np.ndarray:
+    """Random shortcuts between points inside edges (not only waypoints): pick two path parameters,
+    join their points by a straight edge when it is free and shorter in joint space."""
+    path = np.array(path, float)
+    for _ in range(tries):
+        if len(path) < 3:
+            break
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        u0, u1 = np.sort(rng.uniform(0.0, cum[-1], 2))
+        i0, i1 = np.searchsorted(cum, u0, "right") - 1, np.searchsorted(cum, u1, "right") - 1
+        if i0 == i1:
+            continue
+        a = path[i0] + (u0 - cum[i0]) / max(seg[i0], 1e-12) * (path[i0 + 1] - path[i0])
+        b = path[i1] + (u1 - cum[i1]) / max(seg[i1], 1e-12) * (path[i1 + 1] - path[i1])
+        if np.linalg.norm(b - a) >= u1 - u0 - 1e-9 or not checker.edge_free(a, b):
+            continue
+        path = np.concatenate([path[: i0 + 1], a[None], b[None], path[i1 + 1:]])
+    return path
