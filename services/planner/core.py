@@ -55,7 +55,7 @@ class PlannerConfig:
     free_roll_penalty_s: float = 1.0  # prefer fingers closing level (clear of the twig above the apple)
     leaf_weight_s: float = 0.25  # soft cost: a leaf voxel at a pre-grasp counts like this much motion time
     n_ik_random_seeds: int = 12
-    simplify: bool = True  # OMPL simplifySolution + our shortcut (off for the thesis baseline)
+    simplify: bool = True  # shorten OMPL paths (shortcuts, pulled taut; off for the thesis baseline)
     direct_first: bool = True  # try the straight joint-space edge before calling OMPL
     timing: str = "optimal"  # optimal (per-edge optimal / TOPP-RA) | trapezoid (thesis baseline)
     validate: bool = True
