@@ -32,6 +32,7 @@ from typing import Literal
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg.lapack import dposv as _dposv
 
 from . import frames
 from . import robot_description as rd
@@ -148,11 +149,11 @@ class IkFailedError(RuntimeError):
             f"after {result.seeds_tried} seeds, {result.iterations} iterations")
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b for 3-vectors (np.cross costs tens of microseconds on such small inputs)."""
-    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
-    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
-    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
+def _spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with A x = b for a small symmetric positive definite A (LAPACK's Cholesky solve, a quarter
+    of ``np.linalg.solve``'s overhead on 6x6; that LU solve if A is not positive definite)."""
+    _, x, info = _dposv(A, b)
+    return x if info == 0 else np.linalg.solve(A, b)
 
 
 @dataclass
@@ -200,20 +201,24 @@ class IkSolver:
             err = np.concatenate((e_p, e_r))
             J = J6
             rot_err = math.sqrt(float(e_r @ e_r))
-        else:
-            z, zt = R[:, 2], Tt[:3, 2]
-            c = _cross(z, zt)
-            s = math.sqrt(float(c @ c))
-            angle = math.atan2(s, float(z @ zt))
+        else:  # in Python floats: these 3-vectors cost more as numpy arrays than their arithmetic
+            (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+            zt0, zt1, zt2 = Tt[:3, 2].tolist()
+            c0, c1, c2 = r12 * zt2 - r22 * zt1, r22 * zt0 - r02 * zt2, r02 * zt1 - r12 * zt0  # z x z_target
+            s = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+            angle = math.atan2(s, r02 * zt0 + r12 * zt1 + r22 * zt2)
             if s > 1e-12:
-                r = c / s * angle
+                k = angle / s
+                w0, w1, w2 = c0 * k, c1 * k, c2 * k
             elif angle > 1.0:  # anti-parallel: turn about the current x axis
-                r = R[:, 0] * angle
+                w0, w1, w2 = r00 * angle, r10 * angle, r20 * angle
             else:
-                r = np.zeros(3)
-            P = R[:, :2].T  # omega components normal to the current z axis
-            err = np.concatenate((e_p, P @ r))
-            J = np.concatenate((J6[:3], P @ J6[3:]))
+                w0 = w1 = w2 = 0.0
+            # the rotation's components normal to the current z axis (along its x and y)
+            err = np.array((e_p[0], e_p[1], e_p[2], r00 * w0 + r10 * w1 + r20 * w2, r01 * w0 + r11 * w1 + r21 * w2))
+            J = np.empty((5, 6))
+            J[:3] = J6[:3]
+            J[3:] = R[:, :2].T @ J6[3:]
             rot_err = angle
         return _Eval(q, err, J, math.sqrt(float(e_p @ e_p)), rot_err)
 
@@ -237,12 +242,12 @@ class IkSolver:
                     and ev.cost > self.stall_ratio * history[-self.stall_window]):
                 break
             J = ev.J
-            dq = J.T @ np.linalg.solve(J @ J.T + lam * eye, ev.err)
+            dq = J.T @ _spd_solve(J @ J.T + lam * eye, ev.err)
             if at_limit:  # joints at a limit that the step pushes further out are pinned, and it is redone
                 pinned = (at_lo & (dq < 0)) | (at_hi & (dq > 0))
                 if pinned.any():
                     Jf = J * ~pinned
-                    dq = Jf.T @ np.linalg.solve(Jf @ Jf.T + lam * eye, ev.err)
+                    dq = Jf.T @ _spd_solve(Jf @ Jf.T + lam * eye, ev.err)
             n = float(np.abs(dq).max())
             if n > self.max_step_rad:
                 dq *= self.max_step_rad / n

@@ -201,3 +201,14 @@ def test_moved_problem_keeps_orientation_and_checks_the_position(robot: Gen3Lite
     np.testing.assert_allclose(r.q, fresh.q, atol=1e-12)
     with pytest.raises(ValueError, match="position_m"):
         base.moved_to([0.3, float("nan"), 0.3])
+
+
+def test_spd_solve_matches_lu_and_falls_back_when_not_positive_definite() -> None:
+    from pomona.common.ik import _spd_solve
+
+    rng = np.random.default_rng(4)
+    J = rng.normal(size=(5, 6))
+    A, b = J @ J.T + 1e-3 * np.eye(5), rng.normal(size=5)
+    np.testing.assert_allclose(_spd_solve(A, b), np.linalg.solve(A, b), rtol=1e-10, atol=1e-12)
+    indefinite = np.diag([1.0, -2.0, 3.0])  # Cholesky fails: the LU solve answers
+    np.testing.assert_allclose(_spd_solve(indefinite, np.ones(3)), [1.0, -0.5, 1.0 / 3.0])
