@@ -17,6 +17,11 @@ import dataclasses
 import json
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from pomona.services.perception.datasets import LabeledSample
+    from pomona.services.perception.infer import GroupingParams
 
 GRID: dict[str, tuple[float | int, ...]] = {
     "centre_threshold": (0.1, 0.15, 0.2, 0.3, 0.4),
@@ -28,7 +33,7 @@ GRID: dict[str, tuple[float | int, ...]] = {
 }
 
 
-def network_outputs(weights: str, data: str, fmt: str | None, threads: int) -> list[tuple[dict, object]]:
+def network_outputs(weights: str, data: str, fmt: str | None, threads: int) -> list[tuple[dict, LabeledSample]]:
     """(raw outputs, sample) for every image of the dataset."""
     import torch
     from pomona.services.perception.datasets import open_dataset
@@ -50,7 +55,7 @@ def network_outputs(weights: str, data: str, fmt: str | None, threads: int) -> l
     return out
 
 
-def score(cache: list[tuple[dict, object]], params) -> dict[str, float]:
+def score(cache: list[tuple[dict, LabeledSample]], params: GroupingParams) -> dict[str, float]:
     """Apple instance AP50, AP50-95 and touching-apple AP50 over the cached outputs with ``params``."""
     from pomona.services.perception.infer import postprocess, resolve_thresholds
     from pomona.services.perception.metrics import SegmentationEvaluator
@@ -70,7 +75,8 @@ def score(cache: list[tuple[dict, object]], params) -> dict[str, float]:
             "touching_ap50": num(r["apple_touching_ap50"])}
 
 
-def search(cache, start, min_gain: float, passes: int = 2) -> tuple[object, dict, list[dict]]:
+def search(cache: list[tuple[dict, LabeledSample]], start: GroupingParams, min_gain: float, passes: int = 2
+           ) -> tuple[GroupingParams, dict, list[dict]]:
     tried: list[dict] = []
     best, best_s = start, score(cache, start)
     tried.append({"params": dataclasses.asdict(start), **best_s})
