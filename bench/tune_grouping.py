@@ -108,11 +108,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--format", default=None, choices=[None, "twin", "yolo", "coco"])
     ap.add_argument("--out", required=True)
     ap.add_argument("--min-gain", type=float, default=0.003, help="smallest AP50 gain that changes a parameter")
+    ap.add_argument("--passes", type=int, default=2, help="passes over the parameters (stops early if one changes nothing)")
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args(argv)
     cache = network_outputs(a.weights, a.data, a.format, a.threads)
     start = GroupingParams()
-    best, best_s, tried = search(cache, start, a.min_gain)
+    best, best_s, tried = search(cache, start, a.min_gain, a.passes)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     res = {"weights": a.weights, "data": a.data, "n_images": len(cache),

@@ -123,3 +123,35 @@ def test_evaluate_writes_metrics_json(tiny_dataset_and_weights, tmp_path, capsys
     assert m["thresholds"]["metal_wire"] == pytest.approx(0.2) and m["thresholds"]["apple"] == 0.5
     assert len(list((out / "overlays").glob("*.png"))) == 3
     assert "mask AP50" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def twin_frames(tmp_path_factory):
+    """Two labeled frames rendered by the twin (held-out seed 1000, never trained on)."""
+    from pomona.services.perception.twin_data import generate_dataset
+
+    out = tmp_path_factory.mktemp("twin") / "data"
+    assert generate_dataset([1000], out, views_per_scene=2, progress=False) == 2
+    return out
+
+
+def test_tune_grouping_starts_where_evaluate_is_and_never_ends_lower(twin_frames, tmp_path):
+    """With the shipped weights on twin frames: its starting score is `pomona evaluate`'s apple AP50."""
+    from pomona.bench import tune_grouping
+
+    from pomona.services.perception.infer import DEFAULT_WEIGHTS
+
+    data, w = twin_frames, DEFAULT_WEIGHTS
+    assert tune_grouping.main(["--weights", str(w), "--data", str(data), "--format", "twin", "--passes", "1",
+                               "--out", str(tmp_path / "tg")]) == 0
+    r = json.loads((tmp_path / "tg" / "grouping.json").read_text())
+    assert r["n_images"] == 2
+    assert len(r["tried"]) >= 1 + sum(len(v) - 1 for v in tune_grouping.GRID.values())  # one full pass at least
+    assert r["best"]["ap50"] >= r["start"]["ap50"]
+    assert set(r["changed"]) <= set(tune_grouping.GRID)
+    # its starting score is the apple instance AP50 that `pomona evaluate` reports for these weights
+    assert evaluate_main(["--data", str(data), "--format", "twin", "--out", str(tmp_path / "ev"), "--weights", str(w),
+                          "--no-progress"]) == 0
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert m["apple_instance_ap50"] > 0.2  # not a vacuous comparison
+    assert r["start"]["ap50"] == pytest.approx(m["apple_instance_ap50"], abs=1e-9)
