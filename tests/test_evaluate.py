@@ -138,7 +138,6 @@ def twin_frames(tmp_path_factory):
 def test_tune_grouping_starts_where_evaluate_is_and_never_ends_lower(twin_frames, tmp_path):
     """With the shipped weights on twin frames: its starting score is `pomona evaluate`'s apple AP50."""
     from pomona.bench import tune_grouping
-
     from pomona.services.perception.infer import DEFAULT_WEIGHTS
 
     data, w = twin_frames, DEFAULT_WEIGHTS
