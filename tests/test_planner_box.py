@@ -84,14 +84,15 @@ def test_box_move_steps_out_of_a_start_touching_an_apple(world):
     up = np.linalg.inv(np.asarray(ps.config.base_pose_world))[:3, :3] @ np.array([0.0, 0.0, 1.0])
     d = -up - 0.3 * z  # below the held apple and a little back (farther from where it hung)
     c_base = p + d / np.linalg.norm(d) * (held.radius_m + r_new - 0.004)  # overlapping it by 4 mm
-    assert np.linalg.norm(c_base - held.centre_base_m) - held.radius_m - r_new > planner.config.cluster_gap_m
+    cfg = PlannerConfig(cluster_gap_m=0.05)  # the new apple is then outside the held one's cluster: hard
+    assert np.linalg.norm(c_base - held.centre_base_m) - held.radius_m - r_new > cfg.cluster_gap_m
     c_world = (np.asarray(ps.config.base_pose_world) @ np.append(c_base, 1.0))[:3]
     extra = AppleDetection(999, c_world, frames.matrix_to_quat_xyzw(np.eye(3)), r_new, method="oracle")
     ps2 = build_scene(ps.config, clouds, AppleList(apples.stamp_ns, apples.seq, [*apples.apples, extra]))
     req = PlanRequest("b2", q_end, "box", apple_id=AID, timeout_s=30.0)
-    p2 = Planner(ps2)
+    p2 = Planner(ps2, cfg)
     assert p2.checker(AID, round(held.radius_m, 4), cluster_soft=True).in_collision(q_end)
-    no_escape = PlannerConfig(escape_steps_m=())
+    no_escape = dataclasses.replace(cfg, escape_steps_m=())
     with pytest.raises(PlanFailure) as ei:
         Planner(ps2, no_escape).solve(build_problem(req, ps2, no_escape))
     assert ei.value.error is PlanError.START_IN_COLLISION

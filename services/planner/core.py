@@ -47,10 +47,11 @@ class PlannerConfig:
     backoff_m: float = 0.10  # pre-grasp distance from the grasp along -approach
     approach_cone_deg: float = 30.0  # if the given approach axis fails, try axes tilted up to this
     # apples this close to the target (surface gap) are soft while that apple is harvested (to pre-grasp,
-    # approach, retreat, and to the box holding it): the open fingers (an 18.5 cm envelope) cannot reach
-    # into a cluster without brushing them; every other apple stays a hard sphere. The twin counts apple
-    # contacts as soft too.
-    cluster_gap_m: float = 0.05
+    # approach, retreat, and to the box holding it): the open fingers (an 18.5 cm envelope) and the wrist
+    # cannot reach into a cluster without brushing them; every other apple stays a hard sphere. The twin
+    # counts apple contacts as soft too. 8 cm rather than 5 cm: 89.4 % instead of 86.5 % of the reachable
+    # apples planned on seeds 1000-1014, plans with a soft contact 100 instead of 98 (docs/BENCHMARKS.md)
+    cluster_gap_m: float = 0.08
     embedded_min_points: int = 5  # this many hard points inside 0.8 x the target's radius: refuse it
     free_roll_penalty_s: float = 1.0  # prefer fingers closing level (clear of the twig above the apple)
     leaf_weight_s: float = 0.25  # soft cost: a leaf voxel at a pre-grasp counts like this much motion time
