@@ -13,7 +13,6 @@ along a short, relaxed-checked and validated edge (``_escape``) instead of refus
 
 from __future__ import annotations
 
-import itertools
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -321,34 +320,24 @@ class Planner:
 
     @staticmethod
     def _via_path(checker: CollisionChecker, q0: np.ndarray, q1: np.ndarray, speed_scale: float) -> np.ndarray | None:
-        """q0 -> via point(s) -> q1 for the fastest free one among a few cheap ones: the shoulder and elbow
-        (joints 2, 3) raised halfway or fully to home while the others move halfway; some joints first,
-        the rest second (the base, the wrist, base and wrist, the shoulder and elbow, all but the base);
-        home itself; and retract-turn-extend (home's posture at the start's base angle, then at the
-        goal's). None if every one is blocked."""
+        """q0 -> v -> q1 for the fastest free via point v among a few cheap ones: the shoulder and elbow
+        (joints 2, 3) raised halfway to home while the others move halfway, the wrist or the base turned
+        first, or home itself; None if every one is blocked."""
         home = np.array(rd.NAMED_POSES["home"])
         mid = (q0 + q1) / 2
-        cands: list[list[np.ndarray]] = []
+        cands = []
         for w in (0.5, 1.0):
             v = mid.copy()
             v[1:3] = (1 - w) * mid[1:3] + w * home[1:3]
-            cands.append([v])
-        for first in ((0,), (3, 4, 5), (0, 3, 4, 5), (1, 2), (1, 2, 3, 4, 5)):  # these move first, the rest second
+            cands.append(v)
+        for first in ((0,), (3, 4, 5), (0, 3, 4, 5)):  # these joints move first, the rest second
             v = q0.copy()
             v[list(first)] = q1[list(first)]
-            cands.append([v])
-        cands.append([home])
-        lift, land = home.copy(), home.copy()
-        lift[0], land[0] = q0[0], q1[0]
-        cands.append([lift, land])
-
-        def duration(vias: list[np.ndarray]) -> float:
-            pts = [q0, *vias, q1]
-            return sum(timing.edge_duration_s(a, b, speed_scale) for a, b in itertools.pairwise(pts))
-
-        cands.sort(key=duration)
-        for vias in cands:
-            path = np.stack([q0, *vias, q1])
+            cands.append(v)
+        cands.append(home)
+        cands.sort(key=lambda v: timing.edge_duration_s(q0, v, speed_scale) + timing.edge_duration_s(v, q1, speed_scale))
+        for v in cands:
+            path = np.stack([q0, v, q1])
             if checker.path_free(path):
                 return path
         return None
