@@ -75,7 +75,7 @@ def test_box_move_naming_no_apple_infers_the_held_one(world):
 def test_box_move_steps_out_of_a_start_touching_an_apple(world):
     """A start whose held apple overlaps another apple (hard in the planner, soft in the twin) is left
     along a short edge checked with the apples soft, then validated, instead of START_IN_COLLISION."""
-    sc, clouds, apples, ps, planner, res = world
+    sc, clouds, apples, ps, _, res = world
     q_end = res.segments[-1].positions_rad[-1]
     held = ps.apples[AID]
     T = robot_lib.Gen3Lite().fk(q_end)
