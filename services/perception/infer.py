@@ -69,17 +69,19 @@ class SegmentationResult:
 class GroupingParams:
     """How apple instances are formed (see the module docstring).
 
-    Defaults tuned 2026-12-13 for apple instance AP50 on twin validation seeds 10120-10149 (60
-    frames; neither training nor held-out seeds) with the shipped weights; before that they were
-    centre_threshold 0.1, nms_kernel 7, max_vote_dist_px 64 and score = centre score x mean
-    confidence (AP50 0.457 there, 0.556 with these).
+    Defaults tuned for apple instance AP50 on twin validation seeds 10120-10149 (60 frames; neither
+    training nor held-out seeds), each time for the weights shipped then. Session 1 (11:00 UTC):
+    centre_threshold 0.1 -> 0.2, nms_kernel 7 -> 13, max_vote_dist_px 64 -> 32 and the score below
+    (AP50 0.457 -> 0.556). Session 3, stage-5 weights, with ``pomona bench tune_grouping``
+    (docs/BENCHMARKS.md): centre_threshold 0.2 -> 0.1, nms_kernel 13 -> 9, max_vote_dist_px
+    32 -> 48 (AP50 0.678 -> 0.700).
     """
 
-    centre_threshold: float = 0.2
-    nms_kernel: int = 13  # cells at 1/4 resolution (52 px: one peak per apple of the usual 30-60 px radius)
+    centre_threshold: float = 0.1
+    nms_kernel: int = 9  # cells at 1/4 resolution (36 px: one peak per apple of the usual 30-60 px radius)
     max_instances: int = 64
     min_instance_px: int = 30
-    max_vote_dist_px: float = 32.0  # a vote farther than this from every centre joins no centre
+    max_vote_dist_px: float = 48.0  # a vote farther than this from every centre joins no centre
     # instance score = centre_score ** centre_score_power * mean pixel confidence
     #                  * min(1, area_px / area_score_px) ** area_score_power
     centre_score_power: float = 0.5
