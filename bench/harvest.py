@@ -542,12 +542,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.view_offsets:
         extra_orch += ("--view-offsets", args.view_offsets)
     extra_planner: tuple[str, ...] = () if args.scene_memory is None else ("--scene-memory", args.scene_memory)
+    from pomona.launch import SERVICE_ORDER
+
+    stack_services = tuple(s for s in SERVICE_ORDER if s != "orchestrator")  # its flags: the options above
     extra_services: dict[str, tuple[str, ...]] = {}
     for item in args.service_arg:
         name, sep, flags = item.partition("=")
-        if not sep or name not in ("sim", "camera", "perception", "planner", "arm"):
-            raise SystemExit(f"--service-arg takes SERVICE=FLAGS with SERVICE one of sim, camera, perception, "
-                             f"planner, arm; got {item!r}")
+        if not sep or name not in stack_services:
+            raise SystemExit(f"--service-arg takes SERVICE=FLAGS with SERVICE one of {', '.join(stack_services)}; "
+                             f"got {item!r}")
         extra_services[name] = (*extra_services.get(name, ()), *shlex.split(flags))
     signal.signal(signal.SIGTERM, _interrupt)  # stop the stacks cleanly (their finally blocks run)
     results: dict[str, dict[str, Any]] = {}

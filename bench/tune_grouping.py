@@ -34,25 +34,14 @@ GRID: dict[str, tuple[float | int, ...]] = {
 
 
 def network_outputs(weights: str, data: str, fmt: str | None, threads: int) -> list[tuple[dict, LabeledSample]]:
-    """(raw outputs, sample) for every image of the dataset."""
-    import torch
+    """(raw outputs, sample) for every image of the dataset, from the segmenter the service uses."""
     from pomona.services.perception.datasets import open_dataset
-    from pomona.services.perception.infer import load_checkpoint, pad_to_multiple
-    from pomona.services.perception.model import fuse_for_inference
+    from pomona.services.perception.infer import Segmenter, pad_to_multiple
     from tqdm import tqdm
 
-    torch.set_num_threads(threads)
-    model, _ = load_checkpoint(weights)
-    model.eval()
-    fused = fuse_for_inference(model)
+    seg = Segmenter(weights, num_threads=threads)
     ds = open_dataset(data, fmt)
-    out = []
-    with torch.inference_mode():
-        for i in tqdm(range(len(ds)), desc="network"):
-            s = ds[i]
-            x = torch.from_numpy(pad_to_multiple(s.rgb)).permute(2, 0, 1)[None].float().div_(127.5).sub_(1.0)
-            out.append(({k: v.clone() for k, v in fused(x).items()}, s))
-    return out
+    return [(seg.forward(pad_to_multiple(s.rgb)), s) for s in (ds[i] for i in tqdm(range(len(ds)), desc="network"))]
 
 
 def score(cache: list[tuple[dict, LabeledSample]], params: GroupingParams) -> dict[str, float]:
@@ -100,10 +89,10 @@ def search(cache: list[tuple[dict, LabeledSample]], start: GroupingParams, min_g
 
 
 def main(argv: list[str]) -> int:
-    from pomona.services.perception.infer import GroupingParams
+    from pomona.services.perception.infer import DEFAULT_WEIGHTS, GroupingParams
 
     ap = argparse.ArgumentParser(prog="pomona bench tune_grouping", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--weights", default="models/pomona_segnet.pt")
+    ap.add_argument("--weights", default=str(DEFAULT_WEIGHTS), help="checkpoint (default: the shipped one)")
     ap.add_argument("--data", required=True, help="validation dataset (neither training nor held-out)")
     ap.add_argument("--format", default=None, choices=[None, "twin", "yolo", "coco"])
     ap.add_argument("--out", required=True)
@@ -117,7 +106,7 @@ def main(argv: list[str]) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     res = {"weights": a.weights, "data": a.data, "n_images": len(cache),
-           "start": {"params": dataclasses.asdict(start), **tried[0]},
+           "start": tried[0],
            "best": {"params": dataclasses.asdict(best), **best_s},
            "changed": {k: v for k, v in dataclasses.asdict(best).items() if dataclasses.asdict(start)[k] != v},
            "tried": tried}

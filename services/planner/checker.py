@@ -88,7 +88,7 @@ class CollisionChecker:
         if octree is not None:
             env_ids.append((gm.addGeometryObject(pin.GeometryObject("hard_voxels", 0, pin.SE3.Identity(), octree)),
                             False))
-        apple_key = ("apples", tuple(sorted({target_apple_id, *soft_apple_ids}, key=lambda a: (a is None, a or 0))))
+        apple_key = ("apples", frozenset({target_apple_id, *soft_apple_ids}))
         if apple_key not in trees:
             apple_voxels = apple_occupancy(scene, (target_apple_id, *soft_apple_ids))
             trees[apple_key] = (coal.makeOctree(np.ascontiguousarray(apple_voxels), scene.config.apple_resolution_m)
@@ -224,23 +224,25 @@ class CollisionChecker:
         qf, uf = self.param_samples(path, cfg.step_m)
         free_u = uc[~hit_c]
         if len(free_u):
-            j = np.clip(np.searchsorted(free_u, uf), 1, len(free_u)) - 1
-            near = np.minimum(np.abs(uf - free_u[j]), np.abs(uf - free_u[np.minimum(j + 1, len(free_u) - 1)]))
-            need = near > (cfg.coarse_step_m - cfg.step_m) / 2.0
+            need = _distance_to_nearest(free_u, uf) > (cfg.coarse_step_m - cfg.step_m) / 2.0
         else:
             need = np.ones(len(uf), dtype=bool)
         if not need.any():
             return True
         # nearest a coarse hit first: the batch stops at the first collision, and a colliding edge
         # collides there (the verdict does not depend on the order)
-        hit_u = uc[hit_c]
-        j = np.clip(np.searchsorted(hit_u, uf[need]), 1, len(hit_u)) - 1
-        gap = np.minimum(np.abs(uf[need] - hit_u[j]), np.abs(uf[need] - hit_u[np.minimum(j + 1, len(hit_u) - 1)]))
+        gap = _distance_to_nearest(uc[hit_c], uf[need])
         return self.batch_free(qf[need][np.argsort(gap, kind="stable")])
 
     def edge_free(self, qa: np.ndarray, qb: np.ndarray) -> bool:
         """Is the straight joint-space edge qa -> qb free (both ends included)?"""
         return self.path_free(np.stack([np.asarray(qa, float), np.asarray(qb, float)]))
+
+
+def _distance_to_nearest(sorted_u: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """For each value of ``x``, its distance to the nearest value of the sorted, non-empty ``sorted_u``."""
+    j = np.clip(np.searchsorted(sorted_u, x), 1, len(sorted_u)) - 1
+    return np.minimum(np.abs(x - sorted_u[j]), np.abs(x - sorted_u[np.minimum(j + 1, len(sorted_u) - 1)]))
 
 
 def apple_occupancy(scene: PlanningScene, left_out: tuple[int | None, ...]) -> np.ndarray:

@@ -125,6 +125,11 @@ def _validator_shapes(attached_radius_m: float) -> list[_Shape]:
     return out
 
 
+def _overlap_matrix(lo: np.ndarray, hi: np.ndarray, prim_lo: np.ndarray, prim_hi: np.ndarray) -> np.ndarray:
+    """(n, m) bool: box ``lo[i]..hi[i]`` overlaps box ``prim_lo[k]..prim_hi[k]``."""
+    return np.all(lo[:, None, :] <= prim_hi[None], axis=2) & np.all(hi[:, None, :] >= prim_lo[None], axis=2)
+
+
 def aabb_overlaps(lo: np.ndarray, hi: np.ndarray, prim_lo: np.ndarray, prim_hi: np.ndarray,
                   prim_ok: np.ndarray | None = None, block: int = 32) -> tuple[np.ndarray, np.ndarray]:
     """(sample i, primitive k) for every overlap of the boxes ``lo[i]..hi[i]`` (n, 3) with
@@ -140,15 +145,12 @@ def aabb_overlaps(lo: np.ndarray, hi: np.ndarray, prim_lo: np.ndarray, prim_hi: 
     pad = nb * block - n
     lo_b = np.concatenate([lo, np.repeat(lo[-1:], pad, axis=0)]).reshape(nb, block, 3).min(axis=1)
     hi_b = np.concatenate([hi, np.repeat(hi[-1:], pad, axis=0)]).reshape(nb, block, 3).max(axis=1)
-    pl, ph = prim_lo[keep], prim_hi[keep]
-    near = np.all(lo_b[:, None, :] <= ph[None], axis=2) & np.all(hi_b[:, None, :] >= pl[None], axis=2)
+    near = _overlap_matrix(lo_b, hi_b, prim_lo[keep], prim_hi[keep])
     out_i, out_k = [], []
     for b in np.nonzero(near.any(axis=1))[0]:
         ks = keep[near[b]]
         s0, s1 = b * block, min(n, (b + 1) * block)
-        ov = (np.all(lo[s0:s1, None, :] <= prim_hi[ks][None], axis=2)
-              & np.all(hi[s0:s1, None, :] >= prim_lo[ks][None], axis=2))
-        ii, jj = np.nonzero(ov)
+        ii, jj = np.nonzero(_overlap_matrix(lo[s0:s1], hi[s0:s1], prim_lo[ks], prim_hi[ks]))
         out_i.append(ii + s0)
         out_k.append(ks[jj])
     if not out_i:
