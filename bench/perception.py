@@ -1,7 +1,7 @@
 """``pomona bench perception``: scene-update speed and apple accuracy on held-out twin scenes.
 
     pomona bench perception --seeds 1000-1019 --out DIR [--mode auto|model|oracle] [--weights P]
-                            [--device cpu|cuda] [--backend torch|onnx] [--threads N] [--repeats N]
+                            [--device cpu|cuda] [--backend auto|torch|onnx] [--threads N] [--repeats N]
 
 For each seed the twin (``pomona sim``, started here as its own process unless ``--robot-id``
 names a running one) is reset to the generated scene, and one labelled render at the start
@@ -302,7 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", help="model weights; default: the shipped models/pomona_segnet.pt")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="CPU threads for inference (default 1)")
-    p.add_argument("--backend", choices=("torch", "onnx"), default="torch", help="inference backend")
+    p.add_argument("--backend", choices=("auto", "torch", "onnx"), default="auto", help="inference backend (auto: onnx on CPU when onnxruntime is installed)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per frame (the median is kept)")
     p.add_argument("--robot-id", help="use a twin already running under this robot id instead of starting one")
     p.add_argument("--no-plausibility", action="store_true",
@@ -324,7 +324,7 @@ def _segmenter(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
 
     return segment, {"segmentation": "model", "model": {"weights": str(seg.weights_path), "sha256": seg.sha256,
                                                          "device": args.device, "threads": args.threads,
-                                                         "backend": args.backend}}
+                                                         "backend": seg.backend}}
 
 
 def _config(args: argparse.Namespace) -> PerceptionConfig:

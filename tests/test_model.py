@@ -160,6 +160,21 @@ def test_onnx_matches_torch(weights, tmp_path):
     assert (a.class_map == b.class_map).mean() > 0.999
 
 
+def test_onnx_export_is_tagged_with_its_weights_and_remade_when_stale(weights, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from pomona.services.perception.infer import onnx_source_sha256
+
+    onnx_file = tmp_path / "m.onnx"
+    seg = Segmenter(weights, backend="onnx", onnx_path=onnx_file, num_threads=1)
+    assert onnx_source_sha256(onnx_file) == seg.sha256
+    onnx_file.write_bytes(b"not an onnx model")  # stale or broken: made again, not loaded
+    again = Segmenter(weights, backend="onnx", onnx_path=onnx_file, num_threads=1)
+    assert onnx_source_sha256(onnx_file) == again.sha256
+    assert Segmenter(weights, backend="auto", onnx_path=onnx_file).backend == "onnx"
+    with pytest.raises(InferenceError, match="expected one of"):
+        Segmenter(weights, backend="tensorrt")
+
+
 def test_apples_without_a_centre_peak_become_their_own_instances():
     h, w = 96, 160
     yy, xx = np.mgrid[0:h, 0:w]

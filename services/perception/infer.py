@@ -308,11 +308,18 @@ def postprocess(
     )
 
 
+BACKENDS = ("auto", "torch", "onnx")
+ONNX_SOURCE_KEY = "pomona_source_sha256"
+
+
 class Segmenter:
     """Loads a checkpoint and segments RGB images.
 
     ``device``: 'cpu' or 'cuda' (torch backend). ``backend='onnx'`` runs an exported model with
-    onnxruntime instead (``onnx_path``, exported by :func:`export_onnx` if missing).
+    onnxruntime instead (``onnx_path``, default the weights' path with ``.onnx``). The export records
+    the sha256 of the weights it came from; a missing or stale export is made again (into a cache
+    folder when the weights' folder is read-only). ``backend='auto'`` is onnx on CPU when onnxruntime
+    is installed (about 1.6x faster here, outputs checked against torch's in the tests), else torch.
     """
 
     def __init__(
@@ -326,8 +333,8 @@ class Segmenter:
         num_threads: int | None = None,
     ) -> None:
         path = Path(weights_path or os.environ.get("POMONA_SEG_WEIGHTS") or DEFAULT_WEIGHTS)
-        if backend not in ("torch", "onnx"):
-            raise InferenceError(f"backend: expected 'torch' or 'onnx', got {backend!r}")
+        if backend not in BACKENDS:
+            raise InferenceError(f"backend: expected one of {BACKENDS}, got {backend!r}")
         if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
             raise InferenceError(f"device: expected 'cpu' or 'cuda', got {device!r}")
         if device.startswith("cuda") and not torch.cuda.is_available():
@@ -341,6 +348,10 @@ class Segmenter:
         self.thresholds = resolve_thresholds(thresholds)
         self.grouping = grouping or GroupingParams()
         self.device = torch.device(device)
+        if backend == "auto":
+            backend = "onnx" if device == "cpu" and _has_onnxruntime() else "torch"
+        if backend == "onnx" and device != "cpu":
+            raise InferenceError(f"backend 'onnx' runs on the CPU only, got device {device!r}")
         self.backend = backend
         self._ort = None
         if backend == "torch":
@@ -348,9 +359,7 @@ class Segmenter:
             self.model = fused.to(self.device).to(memory_format=torch.channels_last)
         else:
             onnx_file = Path(onnx_path) if onnx_path else path.with_suffix(".onnx")
-            if not onnx_file.is_file() or onnx_file.stat().st_mtime < path.stat().st_mtime:
-                export_onnx(self.model, onnx_file)
-            self._ort = _onnx_session(onnx_file, num_threads)
+            self._ort = _onnx_session(fresh_onnx_export(self.model, onnx_file, self.sha256), num_threads)
 
     def forward(self, rgb: np.ndarray) -> dict[str, torch.Tensor]:
         """Raw network outputs for one padded uint8 image (CPU tensors)."""
@@ -389,8 +398,13 @@ class _OnnxWrapper(torch.nn.Module):
         return out["semantic"], out["heatmap"], out["offset"]
 
 
-def export_onnx(model: PomonaSegNet, path: str | os.PathLike[str], height: int = 480, width: int = 640) -> Path:
-    """Export to ONNX (input 'image' float (1, 3, H, W) in [-1, 1]; the shape is fixed at export)."""
+def export_onnx(model: PomonaSegNet, path: str | os.PathLike[str], height: int = 480, width: int = 640,
+                source_sha256: str | None = None) -> Path:
+    """Export to ONNX (input 'image' float (1, 3, H, W) in [-1, 1]; the shape is fixed at export).
+
+    ``source_sha256`` (the weights' checksum) is stored in the model's metadata as
+    ``pomona_source_sha256``, so that a stale export can be told from a fresh one.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     wrapper = _OnnxWrapper(model.eval()).cpu()
@@ -399,7 +413,47 @@ def export_onnx(model: PomonaSegNet, path: str | os.PathLike[str], height: int =
         wrapper, (x,), str(path), input_names=["image"], output_names=["semantic", "heatmap", "offset"],
         opset_version=17, dynamo=False,
     )
+    if source_sha256 is not None:
+        import onnx
+
+        proto = onnx.load(str(path))
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = ONNX_SOURCE_KEY, source_sha256
+        onnx.save(proto, str(path))
     return path
+
+
+def onnx_source_sha256(path: str | os.PathLike[str]) -> str | None:
+    """The weights' checksum recorded by :func:`export_onnx`, or None (not recorded, unreadable)."""
+    try:
+        import onnx
+        from google.protobuf.message import DecodeError
+    except ImportError:
+        return None
+    try:
+        proto = onnx.load(str(path), load_external_data=False)
+    except (OSError, DecodeError):
+        return None
+    return next((p.value for p in proto.metadata_props if p.key == ONNX_SOURCE_KEY), None)
+
+
+def fresh_onnx_export(model: PomonaSegNet, path: Path, source_sha256: str) -> Path:
+    """``path`` if it holds an export of the weights with ``source_sha256``; otherwise export them
+    there, or into ``$XDG_CACHE_HOME/pomona`` when ``path``'s folder is not writable."""
+    if path.is_file() and onnx_source_sha256(path) == source_sha256:
+        return path
+    if os.access(path.parent if path.parent.exists() else path.parent.parent, os.W_OK):
+        return export_onnx(model, path, source_sha256=source_sha256)
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "pomona" / f"{source_sha256[:16]}.onnx"
+    if cache.is_file() and onnx_source_sha256(cache) == source_sha256:
+        return cache
+    return export_onnx(model, cache, source_sha256=source_sha256)
+
+
+def _has_onnxruntime() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("onnxruntime") is not None and importlib.util.find_spec("onnx") is not None
 
 
 def _onnx_session(path: Path, num_threads: int | None):

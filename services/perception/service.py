@@ -1,7 +1,7 @@
 """``pomona perception``: the scene update (the thesis's INIT step) and the apple queue, over zenoh.
 
     pomona perception [--mode model|oracle] [--weights P] [--device cpu|cuda] [--robot-id ID]
-                      [--backend torch|onnx] [--threads N]
+                      [--backend auto|torch|onnx] [--threads N]
 
 * ``ks.perception_update_scene`` (``SceneUpdateRequest`` -> ``SceneUpdateSummary``): captures a
   fresh frame (``ks.camera_capture`` with ``not_before_ns`` = now), segments it (the model, or the
@@ -261,12 +261,12 @@ def _code(exc: Exception) -> str:
 # --------------------------------------------------------------------------- the model
 
 def model_segmenter(weights: str | None, device: str, thresholds: dict[str, float] | None = None,
-                    num_threads: int | None = None, backend: str = "torch") -> Callable[[RgbdFrame], Segmentation]:
+                    num_threads: int | None = None, backend: str = "auto") -> Callable[[RgbdFrame], Segmentation]:
     """``frame -> Segmentation`` with the segmentation model (``infer.Segmenter``)."""
     from pomona.services.perception.infer import Segmenter
 
     seg = Segmenter(weights, device=device, thresholds=thresholds, num_threads=num_threads, backend=backend)
-    log.info("model %s (sha256 %s), %s on %s", seg.weights_path, seg.sha256[:12], backend, device)
+    log.info("model %s (sha256 %s), %s on %s", seg.weights_path, seg.sha256[:12], seg.backend, device)
 
     def segment(frame: RgbdFrame) -> Segmentation:
         return as_segmentation(seg.infer(frame.color), source="model")
@@ -302,8 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--threads", type=int, default=1,
                    help="CPU threads for inference (default 1: on a busy 2-core machine more threads are slower)")
-    p.add_argument("--backend", choices=("torch", "onnx"), default="torch",
-                   help="inference backend: torch (CPU or CUDA) or onnx (onnxruntime, CPU)")
+    p.add_argument("--backend", choices=("auto", "torch", "onnx"), default="auto",
+                   help="inference backend: torch (CPU or CUDA), onnx (onnxruntime, CPU) or auto "
+                        "(onnx on CPU when onnxruntime is installed, else torch)")
     p.add_argument("--threshold", action="append", metavar="CLASS=P",
                    help="per-class confidence threshold (repeatable); thesis defaults apple=0.5 branch=0.33 "
                         "metal_wire=0.1 background=0.1")
