@@ -95,6 +95,29 @@ def test_evaluator_perfect_and_merged_apples():
     assert r2["apple_touching_ap50"] < 0.6 and r2["apple_instance_ap50"] < 1.0
 
 
+def test_apple_ap50_by_area_follows_cocos_size_ranges():
+    """One small (20x20 px) and one large (120x120 px) labelled apple; the prediction finds only the large
+    one, plus a false small blob: small AP50 0, large AP50 1, no medium apples (None)."""
+    h, w = 300, 400
+    cls = np.zeros((h, w), np.uint8)
+    inst = np.full((h, w), -1, np.int32)
+    cls[10:30, 10:30], inst[10:30, 10:30] = PixelClass.APPLE, 0
+    cls[100:220, 200:320], inst[100:220, 200:320] = PixelClass.APPLE, 1
+    pred_inst = np.full((h, w), -1, np.int32)
+    pred_inst[100:220, 200:320] = 5
+    pred_inst[250:270, 10:30] = 6  # a small false positive (outside every labelled apple)
+    pred_cls = np.where(pred_inst >= 0, int(PixelClass.APPLE), 0).astype(np.uint8)
+    ev = SegmentationEvaluator()
+    ev.add(pred_cls, np.full((h, w), 0.9, np.float32), pred_inst, {5: 0.9, 6: 0.8}, cls, inst)
+    r = ev.result()
+    assert r["n_gt_apples_by_area"] == {"small": 1, "medium": 0, "large": 1}
+    assert r["apple_ap50_by_area"]["small"] == pytest.approx(0.0)
+    assert r["apple_ap50_by_area"]["large"] == pytest.approx(1.0)  # the small false blob is not counted here
+    assert r["apple_ap50_by_area"]["medium"] is None
+    # all sizes: 1 of 2 found, ranked first: precision 1 at the 51 of 101 recall points up to 0.5
+    assert r["apple_instance_ap50"] == pytest.approx(51 / 101)
+
+
 @pytest.fixture()
 def tiny_dataset_and_weights(tmp_path):
     for i in range(3):

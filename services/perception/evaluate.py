@@ -1,7 +1,7 @@
 """``pomona evaluate --data PATH [--format yolo|coco|twin] --out DIR``: accuracy of a segmentation model.
 
 Writes ``DIR/metrics.json`` (per-class ``iou``, ``mask_ap50``, ``mask_ap50_95``; ``apple_instance_ap50``,
-``apple_touching_ap50``, ``n_images``, the model name, path and sha256), overlay PNGs under
+``apple_touching_ap50``, ``apple_ap50_by_area``, ``n_images``, the model name, path and sha256), overlay PNGs under
 ``DIR/overlays/`` (image | labels | prediction) and prints a table like the thesis's tables 6.2/6.4.
 Definitions of every figure: :mod:`pomona.services.perception.metrics`.
 
@@ -82,6 +82,10 @@ def format_table(metrics: dict) -> str:
     lines.append(f"apple instance AP50 {f(metrics['apple_instance_ap50'])}, touching apples AP50 "
                  f"{f(metrics['apple_touching_ap50'])} ({metrics['n_gt_touching_apples']} of "
                  f"{metrics['n_gt_apples']} labelled apples touch another)")
+    by_area, n_area = metrics.get("apple_ap50_by_area", {}), metrics.get("n_gt_apples_by_area", {})
+    if by_area:
+        lines.append("apple AP50 by visible size (COCO ranges): " + ", ".join(
+            f"{k} {f(v).strip()} ({n_area.get(k, 0)})" for k, v in by_area.items()))
     for name, row in THESIS_TABLES.items():
         lines.append(f"  {name}: mask mAP50-95 " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in row.items()))
     return "\n".join(lines)

@@ -19,6 +19,9 @@ How the numbers are defined (the contract of ``metrics.json``):
   **apple_touching_ap50**: the same restricted to labelled apples that touch another labelled
   apple (8-neighbourhood); predictions that match (IoU >= 0.5) a non-touching apple are ignored,
   neither true nor false positives.
+* **apple_ap50_by_area**: apple AP50 by visible size, COCO's ranges (``AREA_RANGES_PX``: small under
+  32x32 px, medium up to 96x96, large above): labelled apples outside the range are ignored, and so are
+  predictions outside it that match no labelled apple of the range.
 * ``mean_mask_ap50_95`` (the HPO objective, as in the thesis) is the mean over APPLE, BRANCH,
   METAL_WIRE and BACKGROUND of mask AP50-95.
 """
@@ -34,6 +37,8 @@ from pomona.common.messages import PixelClass
 IOU_THRESHOLDS = np.round(np.arange(0.5, 0.951, 0.05), 2)
 AP_CLASSES = (PixelClass.APPLE, PixelClass.BRANCH, PixelClass.METAL_WIRE, PixelClass.BACKGROUND)
 MIN_AREA_PX = 10
+# COCO's object sizes (visible pixels, at the image's own resolution): small < 32^2 <= medium < 96^2 <= large
+AREA_RANGES_PX = {"small": (0, 32 ** 2), "medium": (32 ** 2, 96 ** 2), "large": (96 ** 2, 1 << 62)}
 
 
 def iou_matrix(pred_labels: np.ndarray, n_pred: int, gt_labels: np.ndarray, n_gt: int) -> np.ndarray:
@@ -112,8 +117,12 @@ def average_precision(tp: np.ndarray, scores: np.ndarray, n_gt: int) -> float:
 
 
 def match_image(iou: np.ndarray, scores: np.ndarray, threshold: float,
-                gt_ignore: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Greedy COCO matching in one image. Returns (tp bool, ignored bool) per prediction."""
+                gt_ignore: np.ndarray | None = None,
+                pred_ignore: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy COCO matching in one image. Returns (tp bool, ignored bool) per prediction.
+
+    ``pred_ignore``: predictions left out when they match no real ground truth (COCO's rule for
+    detections outside an area range)."""
     n_pred, n_gt = iou.shape
     tp = np.zeros(n_pred, bool)
     ignored = np.zeros(n_pred, bool)
@@ -129,6 +138,8 @@ def match_image(iou: np.ndarray, scores: np.ndarray, threshold: float,
             tp[i] = True
         elif np.any(gt_ignore & (iou[i] >= threshold)):
             ignored[i] = True
+    if pred_ignore is not None:
+        ignored |= ~tp & pred_ignore
     return tp, ignored
 
 
@@ -140,10 +151,10 @@ class _ClassAP:
     n_gt: int = 0
 
     def add(self, iou: np.ndarray, scores: np.ndarray, gt_ignore: np.ndarray | None = None,
-            thresholds: np.ndarray = IOU_THRESHOLDS) -> None:
+            thresholds: np.ndarray = IOU_THRESHOLDS, pred_ignore: np.ndarray | None = None) -> None:
         tps, igs = [], []
         for t in thresholds:
-            tp, ig = match_image(iou, scores, float(t), gt_ignore)
+            tp, ig = match_image(iou, scores, float(t), gt_ignore, pred_ignore)
             tps.append(tp)
             igs.append(ig)
         self.scores.append(np.asarray(scores, np.float64))
@@ -173,6 +184,7 @@ class SegmentationEvaluator:
         self.gt_pixels = np.zeros(len(PixelClass), np.int64)
         self.ap = {c: _ClassAP() for c in AP_CLASSES}
         self.touching = _ClassAP()
+        self.by_area = {name: _ClassAP() for name in AREA_RANGES_PX}
         self.n_apples = 0
         self.n_touching = 0
 
@@ -211,6 +223,11 @@ class SegmentationEvaluator:
         self.n_apples += n_g
         self.n_touching += int(touch.sum())
         self.touching.add(iou[:, :], scores, gt_ignore=~touch, thresholds=np.array([0.5]))
+        gt_area = np.bincount(gl[gl >= 0], minlength=n_g)[:n_g]
+        pred_area = np.bincount(pl[pl >= 0], minlength=n_p)[:n_p]
+        for name, (lo, hi) in AREA_RANGES_PX.items():
+            self.by_area[name].add(iou, scores, gt_ignore=(gt_area < lo) | (gt_area >= hi),
+                                   thresholds=np.array([0.5]), pred_ignore=(pred_area < lo) | (pred_area >= hi))
 
     def result(self) -> dict:
         n_thr = len(IOU_THRESHOLDS)
@@ -237,6 +254,8 @@ class SegmentationEvaluator:
             "mean_mask_ap50": _mean(ap50),
             "apple_instance_ap50": per_class["apple"]["mask_ap50"],
             "apple_touching_ap50": _num(touching),
+            "apple_ap50_by_area": {name: _num(ap.ap_per_threshold(1)[0]) for name, ap in self.by_area.items()},
+            "n_gt_apples_by_area": {name: ap.n_gt for name, ap in self.by_area.items()},
             "n_gt_apples": self.n_apples,
             "n_gt_touching_apples": self.n_touching,
         }
