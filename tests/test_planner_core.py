@@ -135,6 +135,23 @@ def test_checker_with_other_padding_shares_obstacles_and_matches_a_fresh_build(w
         base.with_config(dataclasses.replace(base.config, attached_radius_m=0.04))
 
 
+def test_remembered_path_verdicts_equal_fresh_checks_and_stay_with_their_padding(world):
+    _, ps = world
+    planner = Planner(ps)
+    chk = planner.checker(0, cluster_soft=True)
+    rng = np.random.default_rng(8)
+    edges = [rng.uniform(rd.lower_limits_rad(), rd.upper_limits_rad(), (2, 6)) * 0.5 for _ in range(40)]
+    first = [chk.path_free(e) for e in edges]
+    n = chk.n_checks
+    assert [chk.path_free(e.copy()) for e in edges] == first  # equal arrays, other objects: remembered
+    assert chk.n_checks == n  # ... without checking again
+    assert [chk._path_free(e) for e in edges] == first  # and what a fresh check says
+    assert 3 < sum(first) < 37
+    loose = planner.checker(0, cluster_soft=True, pad_m=0.003)
+    assert not loose._verdicts  # a padding variant does not inherit verdicts made at another padding
+    assert all(loose.path_free(e) for e, ok in zip(edges, first, strict=True) if ok)  # less padding: still free
+
+
 def test_partial_shortcut_shortens_a_zigzag_and_keeps_it_free(world):
     from pomona.services.planner.ompl_planner import partial_shortcut
 
@@ -173,6 +190,24 @@ def test_timing_respects_limits(kind):
     np.testing.assert_allclose(traj.positions_rad[0], path[0])
     np.testing.assert_allclose(traj.positions_rad[-1], path[-1])
     assert traj.joint_names == list(ARM_JOINT_NAMES)
+
+
+@pytest.mark.parametrize("kind", ["linear", "toppra"])
+def test_reversed_timing_plays_the_same_motion_backwards_within_the_limits(kind):
+    rng = np.random.default_rng(5)
+    path = np.cumsum(rng.normal(0, 0.3, (5, 6)), axis=0)
+    fwd = timing.time_linear(path, 0.8, "approach") if kind == "linear" else timing.time_toppra(path, 0.8, "approach")
+    assert fwd is not None
+    back = timing.time_reversed(fwd, "retreat")
+    assert back.label == "retreat" and back.duration_s == pytest.approx(fwd.duration_s)
+    np.testing.assert_allclose(back.positions_rad[0], path[-1])
+    np.testing.assert_allclose(back.positions_rad[-1], path[0])
+    np.testing.assert_allclose(back.velocities_rad_s[[0, -1]], 0.0, atol=1e-12)
+    # velocity = finite difference of the positions (a sign error would flip it)
+    mid = len(back.times_s) // 2
+    fd = (back.positions_rad[mid + 1] - back.positions_rad[mid - 1]) / (back.times_s[mid + 1] - back.times_s[mid - 1])
+    np.testing.assert_allclose(back.velocities_rad_s[mid], fd, atol=0.05 * np.abs(fd).max() + 1e-3)
+    assert timing.check_limits(back, 0.8) == []
 
 
 def test_lower_bound_is_met_by_a_straight_move():

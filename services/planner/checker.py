@@ -11,6 +11,7 @@ path) is checked in one call to ``pinocchio.computeCollisionsInParallel`` over a
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -25,6 +26,7 @@ from pomona.services.planner.scene import PlanningScene
 LOWER = rd.lower_limits_rad()
 UPPER = rd.upper_limits_rad()
 FIXED_LINKS = ("base_link", "shoulder_link")  # they never move relative to the platform
+MEMO_SIZE = 4096  # path_free verdicts remembered per checker
 
 
 @dataclass(frozen=True)
@@ -117,6 +119,7 @@ class CollisionChecker:
         self._set_margins()
         self.n_checks = 0
         self.check_time_s = 0.0  # time spent inside coal/pinocchio calls
+        self._verdicts: OrderedDict[bytes, bool] = OrderedDict()  # path_free memo (see there)
 
     def _set_margins(self) -> None:
         """Per-pair security margins (fine and coarse) in fresh geometry data and pools."""
@@ -145,6 +148,7 @@ class CollisionChecker:
         other._set_margins()
         other.n_checks = 0
         other.check_time_s = 0.0
+        other._verdicts = OrderedDict()  # other margins: other verdicts
         return other
 
     # ---------------------------------------------------------------- configurations
@@ -208,8 +212,22 @@ class CollisionChecker:
         Two levels: sparse samples at the coarse margin (each free one certifies the path within half a
         coarse step of it), then dense samples at the fine margin only where the coarse level did not
         certify (within half a fine step of an uncertified point).
+
+        The verdicts of the last ``MEMO_SIZE`` paths are remembered (keyed by the exact path): path
+        shortening asks about the same edges again and again.
         """
-        path = np.asarray(path, float)
+        path = np.ascontiguousarray(path, dtype=float)
+        key = path.tobytes()
+        if key in self._verdicts:
+            self._verdicts.move_to_end(key)
+            return self._verdicts[key]
+        verdict = self._path_free(path)
+        self._verdicts[key] = verdict
+        if len(self._verdicts) > MEMO_SIZE:
+            self._verdicts.popitem(last=False)
+        return verdict
+
+    def _path_free(self, path: np.ndarray) -> bool:
         if not (np.all(path >= LOWER) and np.all(path <= UPPER)):
             return False
         cfg = self.config

@@ -357,6 +357,17 @@ class Planner:
         info["toppra_rejected"] = info.get("toppra_rejected", 0) + 1
         return linear
 
+    @staticmethod
+    def _reuse_reversed(checker: CollisionChecker, path: np.ndarray, label: str, prev_path: np.ndarray,
+                        prev: JointTrajectory) -> JointTrajectory | None:
+        """The previous segment played backwards when this path is the previous one reversed (the retreat
+        along the approach line): the same timing without timing it again. Its samples are checked with
+        this segment's checker (the retreat holds the apple); None when that check fails."""
+        if path.shape != prev_path.shape or not np.array_equal(path, prev_path[::-1]):
+            return None
+        back = timing.time_reversed(prev, label)
+        return back if checker.path_free(back.positions_rad) else None
+
     # ------------------------------------------------------------------ solve
     def solve(self, problem: PlanProblem) -> PlanResult:
         t0 = time.perf_counter()
@@ -436,7 +447,10 @@ class Planner:
         paths = prefix + paths
         tm["plan"] = (time.perf_counter() - t0) * 1e3
         t1 = time.perf_counter()
-        segs = [self._time(c, p, name, problem, info) for name, c, p in paths]
+        segs: list[JointTrajectory] = []
+        for k, (name, c, p) in enumerate(paths):
+            back = self._reuse_reversed(c, p, name, paths[k - 1][2], segs[-1]) if k else None
+            segs.append(back if back is not None else self._time(c, p, name, problem, info))
         tm["timing"] = (time.perf_counter() - t1) * 1e3
         if cfg.validate:
             t2 = time.perf_counter()

@@ -4,6 +4,7 @@
   synchronised trapezoid in the path parameter). Stays exactly on the checked polyline.
 * ``time_toppra``: TOPP-RA on a cubic spline through the waypoints (time-optimal along that curve).
   The spline leaves the polyline between waypoints, so its samples must be re-checked (the caller does).
+* ``time_reversed``: a trajectory played backwards (the retreat along the approach line).
 * ``lower_bound_s``: the time any trajectory between two rest states needs: each joint's own
   time-optimal bang-(coast)-bang move, the slowest joint decides.
 
@@ -62,7 +63,8 @@ def _edge_profile(dq: np.ndarray, v: np.ndarray, a: np.ndarray) -> tuple[float, 
 def time_linear(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 0.02) -> JointTrajectory:
     """Rest at every waypoint; each edge a time-optimal synchronised trapezoid, sampled every ``dt_s``."""
     v, a = limits(speed_scale)
-    ts, qs, vs, acs = [0.0], [path[0]], [np.zeros(6)], [np.zeros(6)]
+    path = np.asarray(path, float)
+    ts, qs, vs, acs = [np.zeros(1)], [path[:1]], [np.zeros((1, 6))], [np.zeros((1, 6))]
     t_off = 0.0
     for i in range(len(path) - 1):
         dq = path[i + 1] - path[i]
@@ -72,27 +74,29 @@ def time_linear(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 
         ta_ = min(sv / sa, T / 2.0)
         peak = sa * ta_
         n = max(2, int(np.ceil(T / dt_s)))
-        for t in np.linspace(0, T, n + 1)[1:]:
-            if t < ta_:
-                s, sd, sdd = 0.5 * sa * t * t, sa * t, sa
-            elif t > T - ta_:
-                r = T - t
-                s, sd, sdd = 1.0 - 0.5 * sa * r * r, sa * r, -sa
-            else:
-                s, sd, sdd = 0.5 * sa * ta_ * ta_ + peak * (t - ta_), peak, 0.0
-            ts.append(t_off + t)
-            qs.append(path[i] + s * dq)
-            vs.append(sd * dq)
-            acs.append(sdd * dq)
-        qs[-1] = path[i + 1].copy()
-        vs[-1] = np.zeros(6)
+        t = np.linspace(0, T, n + 1)[1:]
+        r = T - t
+        accel, decel = t < ta_, t > T - ta_
+        s = np.where(accel, 0.5 * sa * t * t,
+                     np.where(decel, 1.0 - 0.5 * sa * r * r, 0.5 * sa * ta_ * ta_ + peak * (t - ta_)))
+        sd = np.where(accel, sa * t, np.where(decel, sa * r, peak))
+        sdd = np.where(accel, sa, np.where(decel, -sa, 0.0))
+        q = path[i] + s[:, None] * dq
+        qd = sd[:, None] * dq
+        q[-1] = path[i + 1]
+        qd[-1] = 0.0
+        ts.append(t_off + t)
+        qs.append(q)
+        vs.append(qd)
+        acs.append(sdd[:, None] * dq)
         t_off += T
     if len(ts) < 2:  # start == goal
-        ts.append(dt_s)
-        qs.append(path[-1])
-        vs.append(np.zeros(6))
-        acs.append(np.zeros(6))
-    return JointTrajectory(label, list(ARM_JOINT_NAMES), np.array(ts), np.array(qs), np.array(vs), np.array(acs))
+        ts.append(np.array([dt_s]))
+        qs.append(path[-1:])
+        vs.append(np.zeros((1, 6)))
+        acs.append(np.zeros((1, 6)))
+    return JointTrajectory(label, list(ARM_JOINT_NAMES), np.concatenate(ts), np.concatenate(qs),
+                           np.concatenate(vs), np.concatenate(acs))
 
 
 def time_toppra(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 0.02,
@@ -134,6 +138,15 @@ def _toppra_once(path: np.ndarray, speed_scale: float, label: str, dt_s: float, 
     qd = jt(t, 1)
     qd[0] = qd[-1] = 0.0
     return JointTrajectory(label, list(ARM_JOINT_NAMES), t, q, qd, jt(t, 2))
+
+
+def time_reversed(traj: JointTrajectory, label: str) -> JointTrajectory:
+    """The same motion played backwards: q'(t) = q(T - t). A rest-to-rest trajectory stays within the
+    same (symmetric) velocity and acceleration limits, and passes through the same positions."""
+    T = traj.duration_s
+    return JointTrajectory(label, list(traj.joint_names), (T - traj.times_s[::-1]).copy(),
+                           traj.positions_rad[::-1].copy(), -traj.velocities_rad_s[::-1],
+                           traj.accelerations_rad_s2[::-1].copy())
 
 
 def check_limits(traj: JointTrajectory, speed_scale: float, tol: float = 1e-6) -> list[str]:
