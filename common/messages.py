@@ -197,6 +197,7 @@ class Contact(Message):
     object_class: str  # branch, trunk, pole, wire, apple, leaf, ground, box, platform, self
     hard: bool
     depth_m: float = 0.0
+    segment: str = ""  # label of the trajectory segment executed (set by the orchestrator, which sent it)
 
 
 @register

@@ -79,6 +79,10 @@ def test_whole_stack_harvests_a_seeded_scene_into_the_box(tmp_path):
         assert {a["true_apple_id"] for a in placed} == {a.apple_id for a in in_box}
         assert all(a["truth_source"] == "sim_ground_truth" for a in atts)
         assert all(a["motion_time_s"] > 0 and a["robot_time_s"] > 0 for a in placed)
+        # every contact the twin reported names the segment it happened in (a placed apple was touched)
+        contacts = [c for a in placed for c in a["contacts"]]
+        assert contacts and all(c["segment"] in {"to_pregrasp", "approach", "retreat", "to_box"} or
+                                c["segment"].endswith("_escape") for c in contacts), {c["segment"] for c in contacts}
         # the planner's map is this run's (the orchestrator's run_id reached it through perception's
         # clouds) and fuses every scene update of the run
         run = json.loads(summary.read_text())

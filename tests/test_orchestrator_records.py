@@ -60,7 +60,7 @@ def test_without_a_twin_there_is_no_judge_data():
 
 
 def test_jsonl_round_trip(tmp_path):
-    c = Contact(0.5, "forearm_link", "branch_3", "branch", True, 0.002)
+    c = Contact(0.5, "forearm_link", "branch_3", "branch", True, 0.002, segment="to_box")
     a = records.build_attempt(_rec(), scene_id="s1", contacts=[c], judgement=records.judge(_rec(), _gt(False), _gt(True)))
     log = records.AttemptLog(tmp_path / "x" / "a.jsonl")
     log.write(a)
@@ -71,6 +71,8 @@ def test_jsonl_round_trip(tmp_path):
     assert back[0]["estimated_centre_world_m"] == [0.3, 0.5, 0.6]
     # every field of the schema is in the record
     assert set(back[0]) == {f for f in HarvestAttempt.__dataclass_fields__}
+    assert set(back[0]["contacts"][0]) == {f for f in Contact.__dataclass_fields__}
+    assert back[0]["contacts"][0]["segment"] == "to_box"
     (tmp_path / "bad.jsonl").write_text('{"a": 1}\nnot json\n')
     with pytest.raises(ValueError, match=r"bad\.jsonl:2"):
         records.read_attempts(tmp_path / "bad.jsonl")

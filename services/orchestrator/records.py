@@ -9,6 +9,7 @@ stay empty (``truth_source = ""``).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import threading
@@ -93,9 +94,8 @@ def build_attempt(rec: RecordAttempt, *, scene_id: str, contacts: list[Contact],
 def _jsonable(v: Any) -> Any:
     if isinstance(v, np.ndarray):
         return [float(x) for x in v.tolist()]
-    if isinstance(v, Contact):
-        return {"time_s": v.time_s, "link": v.link, "object_name": v.object_name, "object_class": v.object_class,
-                "hard": v.hard, "depth_m": v.depth_m}
+    if isinstance(v, Contact):  # every field, so that a new one reaches the records too
+        return {f.name: _jsonable(getattr(v, f.name)) for f in dataclasses.fields(v)}
     if isinstance(v, list):
         return [_jsonable(x) for x in v]
     if isinstance(v, dict):
@@ -106,8 +106,6 @@ def _jsonable(v: Any) -> Any:
 
 
 def attempt_to_dict(a: HarvestAttempt) -> dict[str, Any]:
-    import dataclasses
-
     return {f.name: _jsonable(getattr(a, f.name)) for f in dataclasses.fields(a)}
 
 

@@ -453,7 +453,7 @@ class Runner:
                     self._hb_rid = None
             total += rep.duration_s
             self.stats.robot_s += rep.duration_s
-            contacts = list(rep.contacts or [])
+            contacts = [replace(k, segment=seg.label) for k in rep.contacts or []]
             self._contacts.extend(contacts)
             hard += sum(1 for k in contacts if k.hard)
             soft += sum(1 for k in contacts if not k.hard)

@@ -161,6 +161,10 @@ class PlannerService:
             except ValueError as exc:  # e.g. a malformed pose quaternion
                 return PlanReply(req.request_id, False, PlanError.INVALID_REQUEST, str(exc),
                                  planning_time_ms=(time.perf_counter() - t0) * 1e3)
+        if req.target_kind == "apple":
+            log.info("plan %s: apple %s, %.2f s of motion, leaf cost %d on the approach line, %d in all",
+                     req.request_id, req.apple_id, sum(s.duration_s for s in res.segments),
+                     int(res.info.get("leaf_cost_approach", 0)), int(res.info.get("leaf_cost", 0)))
         for seg in res.segments:
             self._traj_pub.put(seg)
         return PlanReply(req.request_id, True, PlanError.NONE, "", res.segments,
