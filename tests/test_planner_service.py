@@ -76,15 +76,19 @@ def test_service_plans_and_rejects_bad_requests():
         time.sleep(0.5)  # let the new publishers' routes settle before the first put
         end = time.monotonic() + 40
         s = None
-        while time.monotonic() < end:  # (re)publish one perception update until the planner shows it
+        # (re)publish one perception update until the planner shows all of it: the first put on a fresh
+        # publisher can go before its route exists, so a scene may be built without one of the clouds
+        def complete(summ: PlanningSceneSummary | None) -> bool:
+            return summ is not None and summ.n_apples == len(sc.apples) and summ.n_hard_voxels > 1000
+
+        while time.monotonic() < end and not complete(s):
             for c in clouds:
                 pubs[ks.perception_cloud(PixelClass(int(c.class_id[0])))].put(c)
             apples_pub.put(apples)
             try:
                 s = summary.wait(8.0, newer_than=summary.count)
-                while s.n_apples != len(sc.apples):
+                while not complete(s):
                     s = summary.wait(4.0, newer_than=summary.count)
-                break
             except QueryTimeout:
                 continue
         assert s is not None
