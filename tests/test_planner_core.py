@@ -174,12 +174,17 @@ def test_partial_shortcut_shortens_a_zigzag_and_keeps_it_free(world):
     assert length(out) < length(zig) - 0.1
 
 
+def _timed_random_path(kind: str, seed: int, label: str = "x"):
+    """A random 5-waypoint joint path and its timing at 0.8 scaling (``kind``: linear or toppra)."""
+    path = np.cumsum(np.random.default_rng(seed).normal(0, 0.3, (5, 6)), axis=0)
+    traj = timing.time_linear(path, 0.8, label) if kind == "linear" else timing.time_toppra(path, 0.8, label)
+    assert traj is not None
+    return path, traj
+
+
 @pytest.mark.parametrize("kind", ["linear", "toppra"])
 def test_timing_respects_limits(kind):
-    rng = np.random.default_rng(4)
-    path = np.cumsum(rng.normal(0, 0.3, (5, 6)), axis=0)
-    traj = timing.time_linear(path, 0.8, "x") if kind == "linear" else timing.time_toppra(path, 0.8, "x")
-    assert traj is not None
+    path, traj = _timed_random_path(kind, 4)
     v, a = timing.limits(0.8)
     dt = np.diff(traj.times_s)
     vel = np.diff(traj.positions_rad, axis=0) / dt[:, None]
@@ -194,10 +199,7 @@ def test_timing_respects_limits(kind):
 
 @pytest.mark.parametrize("kind", ["linear", "toppra"])
 def test_reversed_timing_plays_the_same_motion_backwards_within_the_limits(kind):
-    rng = np.random.default_rng(5)
-    path = np.cumsum(rng.normal(0, 0.3, (5, 6)), axis=0)
-    fwd = timing.time_linear(path, 0.8, "approach") if kind == "linear" else timing.time_toppra(path, 0.8, "approach")
-    assert fwd is not None
+    path, fwd = _timed_random_path(kind, 5, "approach")
     back = timing.time_reversed(fwd, "retreat")
     assert back.label == "retreat" and back.duration_s == pytest.approx(fwd.duration_s)
     np.testing.assert_allclose(back.positions_rad[0], path[-1])
