@@ -112,3 +112,46 @@ def test_service_plans_and_rejects_bad_requests():
         proc.terminate()
         out, _ = proc.communicate(timeout=15)
         assert proc.returncode == 0, out.decode()[-2000:]
+
+
+@pytest.mark.slow
+def test_an_apple_list_put_before_the_planner_subscribed_is_recovered_from_the_latched_value():
+    """Perception's apple list was put before the planner existed (as after a planner restart, or when
+    its subscriber's route is late on a loaded host), so pub/sub never delivers it; a plan request for
+    one of its apples still finds it: the planner asks perception's latched publisher."""
+    from pomona.common.transport import LatchedPublisher
+
+    rid = f"t{os.getpid()}r"
+    ks = KeySpace(rid)
+    session = open_session(TransportConfig.from_env())
+    sc = generate_scene(1010)
+    clouds, apples = bench.oracle_perception(sc)
+    latched = LatchedPublisher(session, ks.perception_apples, AppleList)
+    latched.put(apples)  # nobody subscribes yet
+    proc = subprocess.Popen([sys.executable, "-m", "pomona.services.planner.service", "--robot-id", rid],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        summary = Latest(session, ks.planner_scene, PlanningSceneSummary)
+        pubs = {c.class_id[0]: TypedPublisher(session, ks.perception_cloud(PixelClass(int(c.class_id[0]))),
+                                              LabeledPointCloud) for c in clouds}
+        q0 = np.array(START_JOINTS_RAD)
+        deadline = time.monotonic() + 40
+        s = None
+        while time.monotonic() < deadline and (s is None or s.n_hard_voxels <= 1000):  # clouds only, no apples
+            for c in clouds:
+                pubs[c.class_id[0]].put(c)
+            try:
+                s = summary.wait(4.0, newer_than=summary.count)
+            except QueryTimeout:
+                continue
+        assert s is not None and s.n_hard_voxels > 1000 and s.n_apples == 0
+        rep = query(session, ks.planner_plan, PlanRequest("r9", q0, "apple", apple_id=9, timeout_s=30.0),
+                    PlanReply, 60.0)
+        assert rep.success, rep.message
+        assert summary.wait(5.0).n_apples == len(sc.apples)  # the recovered list is in the scene
+    finally:
+        session.close()
+        proc.terminate()
+        out, _ = proc.communicate(timeout=15)
+        assert proc.returncode == 0, out.decode()[-2000:]
+    assert b"recovered from perception's latched value" in out

@@ -26,6 +26,7 @@ import time
 from dataclasses import replace
 
 import numpy as np
+from pomona.common.codec import MessageError
 from pomona.common.keys import KeySpace
 from pomona.common.messages import (
     AppleList,
@@ -41,6 +42,7 @@ from pomona.common.transport import (
     TransportConfig,
     TypedPublisher,
     declare_token,
+    fetch_latest,
     open_session,
     serve,
     subscribe,
@@ -60,6 +62,7 @@ from pomona.services.planner.scene import (
 
 log = logging.getLogger("pomona.planner")
 APPLE_WAIT_S = 1.5  # how long a request may wait for the apple it names to reach the planning scene
+APPLE_FETCH_S = 0.5  # ... of which this long for perception's latched apple list, if the apple is missing
 
 
 class PlannerService:
@@ -140,11 +143,29 @@ class PlannerService:
         """An apple named by a request may be in an apple list still in flight or in a scene still being
         built (the orchestrator hears perception's reply before the planner has its apple list): wait a
         little for it before the request is judged against the current scene."""
-        if req.target_kind != "apple":
+        if req.target_kind != "apple" or req.apple_id in self.planner.scene.apples:
             return
         deadline = time.monotonic() + min(APPLE_WAIT_S, max(req.timeout_s, 0.0))
+        self._recover_apples(min(APPLE_FETCH_S, max(req.timeout_s, 0.0)))
         while req.apple_id not in self.planner.scene.apples and time.monotonic() < deadline:
             time.sleep(0.02)
+
+    def _recover_apples(self, timeout_s: float) -> None:
+        """Ask perception's latched apple list for its last value: a list published before this
+        subscriber's route existed (a restart, a slow start on a loaded host) never arrives by pub/sub,
+        and every apple of that update would be refused as not in the scene."""
+        try:
+            latest = fetch_latest(self.session, self.ks.perception_apples, AppleList, timeout_s)
+        except MessageError as exc:
+            log.warning("perception's latched apple list does not decode: %s", exc)
+            return
+        if latest is None:
+            return
+        with self._lock:
+            newer = self._apples is None or (latest.seq, latest.stamp_ns) > (self._apples.seq, self._apples.stamp_ns)
+        if newer:
+            log.info("apple list seq %d recovered from perception's latched value", latest.seq)
+            self._on_apples(latest)
 
     def handle(self, req: PlanRequest) -> PlanReply:
         t0 = time.perf_counter()
