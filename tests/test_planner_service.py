@@ -155,3 +155,52 @@ def test_an_apple_list_put_before_the_planner_subscribed_is_recovered_from_the_l
         out, _ = proc.communicate(timeout=15)
         assert proc.returncode == 0, out.decode()[-2000:]
     assert b"recovered from perception's latched value" in out
+
+
+@pytest.mark.slow
+def test_a_branch_cloud_put_before_the_planner_subscribed_is_recovered_before_planning():
+    """The branch cloud of an update was put before the planner existed; the other clouds and the
+    apple list arrive. Before planning for an apple of that update the planner fetches the missing
+    cloud from perception's latched publisher, so it does not plan through those branches."""
+    from pomona.common.transport import LatchedPublisher
+
+    rid = f"t{os.getpid()}c"
+    ks = KeySpace(rid)
+    session = open_session(TransportConfig.from_env())
+    sc = generate_scene(1010)
+    clouds, apples = bench.oracle_perception(sc)
+    by_cls = {PixelClass(int(c.class_id[0])): c for c in clouds}
+    pubs = {cls: LatchedPublisher(session, ks.perception_cloud(cls), LabeledPointCloud) for cls in by_cls}
+    pubs[PixelClass.BRANCH].put(by_cls[PixelClass.BRANCH])  # nobody subscribes yet: lost for pub/sub
+    apples_pub = TypedPublisher(session, ks.perception_apples, AppleList)
+    proc = subprocess.Popen([sys.executable, "-m", "pomona.services.planner.service", "--robot-id", rid],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        summary = Latest(session, ks.planner_scene, PlanningSceneSummary)
+        q0 = np.array(START_JOINTS_RAD)
+        deadline = time.monotonic() + 40
+        s = None
+        while time.monotonic() < deadline and (s is None or s.n_apples != len(sc.apples)):
+            for cls, c in by_cls.items():
+                if cls is not PixelClass.BRANCH:
+                    pubs[cls].put(c)
+            apples_pub.put(apples)
+            try:
+                s = summary.wait(4.0, newer_than=summary.count)
+            except QueryTimeout:
+                continue
+        assert s is not None and s.n_apples == len(sc.apples)
+        without = s.n_hard_voxels  # wires only
+        rep = query(session, ks.planner_plan, PlanRequest("c9", q0, "apple", apple_id=9, timeout_s=30.0),
+                    PlanReply, 60.0)
+        assert rep.success, rep.message
+        end = time.monotonic() + 5.0  # the summary of the scene with the branches is put just after its swap
+        while (summary.get() is None or summary.get().n_hard_voxels <= without + 1000) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert summary.get().n_hard_voxels > without + 1000, (without, summary.get())
+    finally:
+        session.close()
+        proc.terminate()
+        out, _ = proc.communicate(timeout=15)
+        assert proc.returncode == 0, out.decode()[-2000:]
+    assert b"branch cloud of update seq" in out and b"recovered from perception's latched value" in out

@@ -141,6 +141,20 @@ def test_bad_memory_inputs_are_refused():
     mixed.class_id[1] = int(PixelClass.LEAVES)
     with pytest.raises(SceneError, match="per-class"):
         mem.add(mixed)
+    with pytest.raises(SceneError, match="key of class"):  # a branch cloud on the wire key
+        mem.add(cloud(PixelClass.BRANCH, [[0, 0, 0]], 1), int(PixelClass.METAL_WIRE))
+
+
+def test_missing_classes_names_the_clouds_an_update_lacks_empty_ones_included():
+    mem = SceneMemory()
+    assert mem.missing_classes(3) == {int(c) for c in PixelClass}
+    mem.add(cloud(PixelClass.BRANCH, [[0, 0, 0]], 3), int(PixelClass.BRANCH))
+    mem.add(cloud(PixelClass.METAL_WIRE, np.zeros((0, 3)), 3), int(PixelClass.METAL_WIRE))  # empty: its key says
+    assert mem.missing_classes(3) == {int(c) for c in PixelClass} - {int(PixelClass.BRANCH), int(PixelClass.METAL_WIRE)}
+    for c in set(PixelClass) - {PixelClass.BRANCH, PixelClass.METAL_WIRE}:
+        mem.add(cloud(c, np.zeros((0, 3)), 3), int(c))
+    assert mem.missing_classes(3) == set()
+    assert len(points_of(mem, PixelClass.BRANCH)) == 1  # empty clouds of other classes change nothing
 
 
 # --------------------------------------------------------------------------- the service process

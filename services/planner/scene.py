@@ -307,11 +307,17 @@ class SceneMemory:
         self.run_id = run_id
         self._updates = {}
 
-    def add(self, cloud: LabeledPointCloud) -> bool:
-        """Keep ``cloud``; False when it is a late cloud of an earlier run (older than what is kept)."""
+    def add(self, cloud: LabeledPointCloud, cls: int | None = None) -> bool:
+        """Keep ``cloud``; False when it is a late cloud of an earlier run (older than what is kept).
+
+        ``cls``: the class whose key it came on (an empty cloud carries no class of its own); a
+        non-empty cloud must hold that class only."""
         if cloud.frame_id != "world":
             raise SceneError(f"clouds must be in frame 'world', got {cloud.frame_id!r}", cloud)
-        cls = _cloud_class(cloud)
+        own = _cloud_class(cloud)
+        if cls is not None and own not in (-1, cls):
+            raise SceneError(f"a cloud on the key of class {cls} holds class {own}", cloud)
+        cls = own if cls is None else cls
         if cloud.run_id != self.run_id:
             if self._updates and cloud.stamp_ns < max(u.stamp_ns for u in self._updates.values()):
                 return False
@@ -323,6 +329,11 @@ class SceneMemory:
         u.clouds[cls] = cloud
         self._forget()
         return True
+
+    def missing_classes(self, seq: int) -> set[int]:
+        """The PixelClass values with no cloud of update ``seq`` (perception puts one per class per update)."""
+        u = self._updates.get(seq)
+        return {int(c) for c in PixelClass} - (set(u.clouds) if u is not None else set())
 
     def _forget(self) -> None:
         cfg = self.config

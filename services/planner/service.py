@@ -1,7 +1,9 @@
 """``pomona planner``: the motion-planner service.
 
-* subscribes to ``ks.perception_clouds`` (one LabeledPointCloud per class) and ``ks.perception_apples``
-  (AppleList); a worker thread rebuilds the planning scene after each update and publishes a
+* subscribes to ``ks.perception_cloud(cls)`` for every class (one LabeledPointCloud per class and update)
+  and ``ks.perception_apples`` (AppleList); an apple list or cloud that pub/sub never delivered (put
+  before this subscriber's route existed) is fetched from perception's latched publishers when a
+  request needs it; a worker thread rebuilds the planning scene after each update and publishes a
   PlanningSceneSummary on ``ks.planner_scene``. ``--scene-memory accumulate`` (default) fuses the branch,
   wire and leaf clouds of the run's last updates in world (a cloud tagged with a new ``run_id`` starts an
   empty map); ``clear`` uses the newest update only (the thesis). Apples always come from the newest update;
@@ -18,6 +20,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import os
 import signal
@@ -32,6 +35,7 @@ from pomona.common.messages import (
     AppleList,
     JointTrajectory,
     LabeledPointCloud,
+    PixelClass,
     PlanError,
     PlanningSceneSummary,
     PlanReply,
@@ -74,23 +78,26 @@ class PlannerService:
         self._memory = SceneMemory(memory_config)
         self._apples: AppleList | None = None
         self._dirty = threading.Event()
+        self._builds = 0  # scenes built so far (a waiter can tell a newer one)
         self._stop = threading.Event()
         self.planner = Planner(build_scene(scene_config, [], None), planner_config)
         self._plan_lock = threading.Lock()
         self._scene_pub = LatchedPublisher(session, ks.planner_scene, PlanningSceneSummary)  # late joiners too
         self._traj_pub = TypedPublisher(session, ks.planner_trajectory, JointTrajectory)
-        self._subs = [subscribe(session, ks.perception_clouds, LabeledPointCloud, self._on_cloud),
-                      subscribe(session, ks.perception_apples, AppleList, self._on_apples)]
+        # one subscriber per class key: an empty cloud carries no class, its key does
+        self._subs = [subscribe(session, ks.perception_cloud(cls), LabeledPointCloud,
+                                functools.partial(self._on_cloud, int(cls))) for cls in PixelClass]
+        self._subs.append(subscribe(session, ks.perception_apples, AppleList, self._on_apples))
         # plans take up to seconds: the handler runs on a worker thread, never on zenoh's
         self._queryable = serve(session, ks.planner_plan, PlanRequest, self.handle, threaded=True, max_pending=8)
         self._token = declare_token(session, ks.health("planner"))
         self._worker = threading.Thread(target=self._rebuild_loop, name="planner-scene", daemon=True)
         self._worker.start()
 
-    def _on_cloud(self, cloud: LabeledPointCloud) -> None:
+    def _on_cloud(self, cls: int, cloud: LabeledPointCloud) -> None:
         with self._lock:
             try:
-                if not self._memory.add(cloud):
+                if not self._memory.add(cloud, cls):
                     log.info("cloud seq %d of an earlier run %r ignored", cloud.seq, cloud.run_id)
                     return
             except SceneError as exc:
@@ -123,6 +130,7 @@ class PlannerService:
             planner = Planner(scene, self.planner_config)
             with self._plan_lock:
                 self.planner = planner
+                self._builds += 1
             self._scene_pub.put(replace(scene.summary(), n_updates=n_updates, run_id=run_id,
                                         build_ms=scene.build_ms + fuse_ms))
             log.info("scene seq %d: %d hard voxels, %d leaf voxels, %d apples from %d updates of run %r, "
@@ -143,12 +151,43 @@ class PlannerService:
         """An apple named by a request may be in an apple list still in flight or in a scene still being
         built (the orchestrator hears perception's reply before the planner has its apple list): wait a
         little for it before the request is judged against the current scene."""
-        if req.target_kind != "apple" or req.apple_id in self.planner.scene.apples:
+        if req.target_kind != "apple":
             return
         deadline = time.monotonic() + min(APPLE_WAIT_S, max(req.timeout_s, 0.0))
-        self._recover_apples(min(APPLE_FETCH_S, max(req.timeout_s, 0.0)))
+        fetch_s = min(APPLE_FETCH_S, max(req.timeout_s, 0.0))
+        if req.apple_id not in self.planner.scene.apples:
+            self._recover_apples(fetch_s)
         while req.apple_id not in self.planner.scene.apples and time.monotonic() < deadline:
             time.sleep(0.02)
+        builds = self._builds
+        if self._recover_clouds(fetch_s):  # the apple's update lacked a cloud: wait for a scene built with it
+            while self._builds == builds and time.monotonic() < deadline:
+                time.sleep(0.02)
+
+    def _recover_clouds(self, timeout_s: float) -> bool:
+        """Fetch from perception's latched publishers the clouds of the current apple list's update that
+        never arrived (a put before this subscriber's route existed): planning without, say, that
+        update's branch cloud would plan through those branches. True if one was recovered."""
+        with self._lock:
+            apples = self._apples
+            missing = self._memory.missing_classes(apples.seq) if apples is not None else set()
+        if apples is None or not missing:
+            return False
+        got = []
+        for cls in sorted(missing):
+            try:
+                cloud = fetch_latest(self.session, self.ks.perception_cloud(PixelClass(cls)), LabeledPointCloud,
+                                     timeout_s)
+            except MessageError as exc:
+                log.warning("perception's latched %s cloud does not decode: %s", PixelClass(cls).name, exc)
+                continue
+            if cloud is not None and cloud.seq == apples.seq:
+                got.append((cls, cloud))
+        for cls, cloud in got:
+            log.info("%s cloud of update seq %d recovered from perception's latched value",
+                     PixelClass(cls).name.lower(), cloud.seq)
+            self._on_cloud(cls, cloud)
+        return bool(got)
 
     def _recover_apples(self, timeout_s: float) -> None:
         """Ask perception's latched apple list for its last value: a list published before this
