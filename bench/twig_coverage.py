@@ -28,11 +28,11 @@ N_AXIS_POINTS = 21
 
 def hit_branches(records: Path) -> dict[str, str]:
     """Branch segment name -> the trajectory segment label of its (last) hard contact in one record file."""
+    from pomona.services.orchestrator.records import read_attempts
+
     hits: dict[str, str] = {}
-    for line in records.read_text(encoding="utf-8").splitlines():
-        if not line.strip():
-            continue
-        for c in json.loads(line).get("contacts", []):
+    for attempt in read_attempts(records):
+        for c in attempt.get("contacts") or []:
             if c["hard"] and c["object_class"] == "branch":
                 hits[c["object_name"]] = c.get("segment", "")
     return hits

@@ -94,7 +94,7 @@ def build_attempt(rec: RecordAttempt, *, scene_id: str, contacts: list[Contact],
 def _jsonable(v: Any) -> Any:
     if isinstance(v, np.ndarray):
         return [float(x) for x in v.tolist()]
-    if isinstance(v, Contact):  # every field, so that a new one reaches the records too
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):  # every field: a new one reaches the records too
         return {f.name: _jsonable(getattr(v, f.name)) for f in dataclasses.fields(v)}
     if isinstance(v, list):
         return [_jsonable(x) for x in v]
@@ -106,7 +106,8 @@ def _jsonable(v: Any) -> Any:
 
 
 def attempt_to_dict(a: HarvestAttempt) -> dict[str, Any]:
-    return {f.name: _jsonable(getattr(a, f.name)) for f in dataclasses.fields(a)}
+    out: dict[str, Any] = _jsonable(a)
+    return out
 
 
 class AttemptLog:

@@ -442,8 +442,10 @@ def fresh_onnx_export(model: PomonaSegNet, path: Path, source_sha256: str) -> Pa
     there, or into ``$XDG_CACHE_HOME/pomona`` when ``path``'s folder is not writable."""
     if path.is_file() and onnx_source_sha256(path) == source_sha256:
         return path
-    if os.access(path.parent if path.parent.exists() else path.parent.parent, os.W_OK):
+    try:
         return export_onnx(model, path, source_sha256=source_sha256)
+    except OSError:  # a read-only models folder: the user's cache instead
+        pass
     cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "pomona" / f"{source_sha256[:16]}.onnx"
     if cache.is_file() and onnx_source_sha256(cache) == source_sha256:
         return cache

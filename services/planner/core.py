@@ -363,7 +363,7 @@ class Planner:
         """The previous segment played backwards when this path is the previous one reversed (the retreat
         along the approach line): the same timing without timing it again. Its samples are checked with
         this segment's checker (the retreat holds the apple); None when that check fails."""
-        if path.shape != prev_path.shape or not np.array_equal(path, prev_path[::-1]):
+        if not np.array_equal(path, prev_path[::-1]):  # (different shapes: not equal)
             return None
         back = timing.time_reversed(prev, label)
         return back if checker.path_free(back.positions_rad) else None
