@@ -126,9 +126,21 @@ def _read_to_end(drv):
     return [f for f in got if f.color.any() or f.depth.any()]
 
 
-def _check_sdk_frames(frames_, rec, source):
-    assert len(frames_) == len(rec.depths), "every known frame must come back, in order"
-    for k, f in enumerate(frames_):
+def _recorded_index(frame, rec) -> int:
+    matches = [k for k, c in enumerate(rec.colors) if np.array_equal(frame.color, c)]
+    assert len(matches) == 1, "every frame must be one of the recorded colour frames"
+    return matches[0]
+
+
+def _check_sdk_frames(frames_, rec, source, *, every: bool = True):
+    """Each frame is a recorded colour frame with its own depth; ``every``: all of them, in order
+    (else an increasing subsequence, as a live-like pipeline may skip frames)."""
+    ks = [_recorded_index(f, rec) for f in frames_]
+    if every:
+        assert ks == list(range(len(rec.depths))), "every known frame must come back, in order"
+    else:
+        assert ks and ks == sorted(set(ks)), "frames must come back in order, without repeats"
+    for k, f in zip(ks, frames_, strict=True):
         assert f.source == source
         assert f.color.shape == (480, 640, 3) and f.color.dtype == np.uint8
         assert f.depth.shape == (480, 640) and f.depth.dtype == np.uint16
@@ -165,9 +177,41 @@ def test_sdk_recording_through_realsense_driver(sdk_recording):
     with drv:
         assert drv._rs.device_serial == sdk_recording.serial
         got = _read_to_end(drv)
-    _check_sdk_frames(got, sdk_recording, "realsense")
+    # the live code path: its pipeline may skip a pair, but never pairs colour k with depth k+1
+    _check_sdk_frames(got, sdk_recording, "realsense", every=False)
     # a recorded hardware-clock stamp is not host time: frames are stamped on arrival
     assert all(f.stamp_ns > t0 for f in got)
+
+
+def test_sdk_replay_gives_every_frame_to_a_slow_reader(tmp_path):
+    pytest.importorskip("pyrealsense2")
+    rec = fixtures.write_sdk_recording(tmp_path / "long.db3", count=12, seed=5)
+    got = []
+    with ReplayDriver(rec.path) as drv:
+        with pytest.raises(EndOfStream):
+            while True:
+                got.append(drv.read(2.0))
+                time.sleep(0.05)  # slower than the SDK reads the file
+        assert drv._rs.unpaired_frames == 0
+    _check_sdk_frames([f for f in got if f.color.any()], rec, "replay")
+
+
+def test_sdk_replay_pairs_by_timestamp_and_skips_a_colour_frame_without_depth(tmp_path):
+    pytest.importorskip("pyrealsense2")
+    rec = fixtures.write_sdk_recording(tmp_path / "gap.db3", count=4, seed=9, colour_only=(1,))
+    with ReplayDriver(rec.path) as drv:
+        got = _read_to_end(drv)
+        assert drv._rs.unpaired_frames == 1
+    assert [_recorded_index(f, rec) for f in got] == [0, 2, 3]
+    _check_sdk_frames(got, rec, "replay", every=False)  # each with its own depth, not depth 2 with colour 1
+
+
+def test_sdk_replay_loops(tmp_path):
+    pytest.importorskip("pyrealsense2")
+    rec = fixtures.write_sdk_recording(tmp_path / "loop.db3", count=2, seed=4)
+    with ReplayDriver(rec.path, loop=True) as drv:
+        ks = [_recorded_index(f, rec) for f in (drv.read(2.0) for _ in range(12)) if f.color.any()]
+    assert ks[:4] == [0, 1, 0, 1], "the recording starts again after its last frame"
 
 
 def test_sdk_align_to_colour_with_different_depth_intrinsics(tmp_path):

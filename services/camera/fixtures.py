@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -101,12 +102,14 @@ def write_sdk_recording(path: str | Path, count: int = 5, *, seed: int = 0,
                         color_intrinsics: CameraIntrinsics = D435I_LIKE,
                         depth_intrinsics: CameraIntrinsics | None = None, depth_units_m: float = 0.001,
                         fps: int = 30, serial: str = "000011112222",
-                        constant_depth_mm: int | None = None) -> SdkRecording:
+                        constant_depth_mm: int | None = None,
+                        colour_only: Collection[int] = ()) -> SdkRecording:
     """Record ``count`` known colour + depth frames from a pyrealsense2 software device to ``path`` (.db3).
 
     Depth and colour share the same optical centre (identity extrinsics), so a constant
     depth (``constant_depth_mm``, frame k holds ``constant_depth_mm + k``) stays exactly that
     value after ``rs.align`` wherever the depth field of view covers the colour image.
+    Known frames whose index is in ``colour_only`` are recorded without their depth frame.
     """
     from .drivers.realsense import import_pyrealsense2
 
@@ -157,14 +160,18 @@ def write_sdk_recording(path: str | Path, count: int = 5, *, seed: int = 0,
     # syncer at playback start), so black warm-up frames go first; they are not returned.
     warmup_color = np.zeros_like(colors[0]) if count else np.zeros((h, w, 3), np.uint8)
     warmup_depth = np.zeros((depth_intrinsics.height, depth_intrinsics.width), np.uint16)
-    sequence = [(warmup_color, warmup_depth, 1000.0 + i * 1000.0 / fps) for i in range(WARMUP_FRAMES)]
-    sequence += list(zip(colors, depths, stamps, strict=True))
+    sequence: list[tuple[np.ndarray, np.ndarray | None, float]] = [
+        (warmup_color, warmup_depth, 1000.0 + i * 1000.0 / fps) for i in range(WARMUP_FRAMES)]
+    sequence += [(c, None if k in colour_only else d, t)
+                 for k, (c, d, t) in enumerate(zip(colors, depths, stamps, strict=True))]
     time.sleep(0.2)  # frames injected right after start() are often lost
     t_start = time.monotonic()
     for k, (color, depth, stamp_ms) in enumerate(sequence):
         time.sleep(max(0.0, t_start + k / fps - time.monotonic()))
         for sensor, profile, pixels, bpp in ((depth_sensor, depth_profile, depth, 2),
                                              (color_sensor, color_profile, color, 3)):
+            if pixels is None:
+                continue
             f = rs.software_video_frame()
             f.pixels = np.ascontiguousarray(pixels)
             f.bpp = bpp

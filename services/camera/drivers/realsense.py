@@ -10,9 +10,11 @@ Stamps: a live device's frame timestamp when it is on the host clock (``global_t
 ``system_time`` domain, which the D435i gives by default) and plausible; otherwise the host
 time at which the frame set arrived.
 
-:class:`RsPipeline` is the pyrealsense2 core (open, align, convert) shared with the ``replay``
-driver's ``.bag``/``.db3`` playback. ``RealsenseDriver(device_file=...)`` runs the very same
-device code path on a recorded device instead of a live one (for tests without hardware).
+:class:`RsPipeline` is the pyrealsense2 pipeline core (open, align, convert). The ``replay``
+driver plays ``.bag``/``.db3`` files sensor by sensor instead (:mod:`.rs_playback`), because a
+pipeline may drop pairs of a recording played at full speed. ``RealsenseDriver(device_file=...)``
+runs the very same pipeline code path as a live device, on a recording (for tests without
+hardware); like a live camera, it may skip frames.
 """
 
 from __future__ import annotations
@@ -59,13 +61,26 @@ class RsFrames:
     numbers: tuple[int, int]
 
 
+def pair_tolerance_ms(fps: int) -> float:
+    """Largest colour-depth timestamp gap of a true pair: a frame's nearest partner on another
+    stream at ``fps`` is at most half a frame period away; the next one is a period away."""
+    if fps <= 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    return 0.5 * 1000.0 / fps
+
+
 def intrinsics_from_rs(intr: Any) -> CameraIntrinsics:
     return CameraIntrinsics(width=int(intr.width), height=int(intr.height), fx=float(intr.fx), fy=float(intr.fy),
                             cx=float(intr.ppx), cy=float(intr.ppy), model=str(intr.model.name),
                             coeffs=[float(c) for c in intr.coeffs])
 
 
-def _to_rgb(rs: Any, color_frame: Any) -> np.ndarray:
+def colour_formats(rs: Any) -> tuple[Any, ...]:
+    """The colour stream formats :func:`to_rgb` converts."""
+    return (rs.format.rgb8, rs.format.bgr8, rs.format.rgba8, rs.format.bgra8)
+
+
+def to_rgb(rs: Any, color_frame: Any) -> np.ndarray:
     fmt = color_frame.get_profile().format()
     img = np.asanyarray(color_frame.get_data())
     if fmt == rs.format.rgb8:
@@ -98,6 +113,7 @@ class RsPipeline:
         self._align: Any = None
         self._playback: Any = None
         self._last_numbers: tuple[int, int] = (-1, -1)
+        self._pair_tolerance_ms = 0.0
 
     def _wanted(self) -> str:
         what = self.request.describe() if self.request else "any colour + depth streams"
@@ -141,6 +157,8 @@ class RsPipeline:
         self.depth_scale_m = float(device.first_depth_sensor().get_depth_scale())
         self._align = rs.align(rs.stream.color)
         self._last_numbers = (-1, -1)
+        fps = max(int(profile.get_stream(s).fps()) for s in (rs.stream.color, rs.stream.depth))
+        self._pair_tolerance_ms = pair_tolerance_ms(fps)
 
     def next(self, timeout_s: float) -> RsFrames:
         """The next colour + aligned depth pair in which both frames are new."""
@@ -167,12 +185,15 @@ class RsPipeline:
             # stream; keep only sets where both frames are new.
             if numbers[0] == self._last_numbers[0] or numbers[1] == self._last_numbers[1]:
                 continue
+            # ... and it can pair colour k with depth k+1: keep only nearest partners
+            if abs(float(color.get_timestamp()) - float(depth.get_timestamp())) > self._pair_tolerance_ms:
+                continue
             self._last_numbers = numbers
             aligned = self._align.process(frameset)
             depth_aligned = aligned.get_depth_frame()
             domain = frameset.get_frame_timestamp_domain()
             return RsFrames(
-                color_rgb=_to_rgb(rs, aligned.get_color_frame()),
+                color_rgb=to_rgb(rs, aligned.get_color_frame()),
                 depth=np.ascontiguousarray(np.asanyarray(depth_aligned.get_data()), dtype=np.uint16),
                 timestamp_ms=float(frameset.get_timestamp()),
                 host_clock=domain in (rs.timestamp_domain.global_time, rs.timestamp_domain.system_time),

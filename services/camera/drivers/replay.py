@@ -2,7 +2,8 @@
 
 ``path`` is either a recorded folder (see :mod:`pomona.services.camera.folder`) or a file
 recorded by the RealSense SDK (``.bag``, or ``.db3``, the rosbag2 format that pyrealsense2
->= 2.56 writes), played with pyrealsense2 playback, not in real time, depth aligned to colour.
+>= 2.56 writes), played sensor by sensor with pyrealsense2 playback (every recorded pair, see
+:mod:`.rs_playback`), not in real time, depth aligned to colour.
 
 Frames come out as fast as they are read; the caller paces them (``paced_by_source = False``).
 ``loop=True`` starts again at the end, otherwise :class:`EndOfStream` is raised.
@@ -19,8 +20,8 @@ from pathlib import Path
 
 from pomona.common.messages import RgbdFrame
 
-from . import realsense
 from .base import FRAME_ID, CameraDriver, CameraNotFound, EndOfStream, now_ns
+from .rs_playback import RsPlayback
 
 SDK_SUFFIXES = (".bag", ".db3")
 MAX_CACHED_FRAMES = 64  # decoded folder frames kept in memory when looping (about 1.5 MB each)
@@ -38,7 +39,7 @@ class ReplayDriver(CameraDriver):
         self._paths: list[Path] = []
         self._cache: dict[int, RgbdFrame] = {}
         self._index = 0
-        self._rs: realsense.RsPipeline | None = None
+        self._rs: RsPlayback | None = None
 
     @property
     def is_sdk_recording(self) -> bool:
@@ -52,7 +53,7 @@ class ReplayDriver(CameraDriver):
                                  f"`pomona record` or a RealSense {'/'.join(SDK_SUFFIXES)} file")
         self._index = 0
         if self.is_sdk_recording:
-            self._rs = realsense.RsPipeline(device_file=str(self.path), request=None, repeat=self.loop)
+            self._rs = RsPlayback(str(self.path), repeat=self.loop)
             self._rs.open()
             return
         self._paths = folder.frame_paths(self.path)
