@@ -192,16 +192,23 @@ def test_sdk_replay_gives_every_frame_to_a_slow_reader(tmp_path):
             while True:
                 got.append(drv.read(2.0))
                 time.sleep(0.05)  # slower than the SDK reads the file
-        assert drv._rs.unpaired_frames == 0
-    _check_sdk_frames([f for f in got if f.color.any()], rec, "replay")
+        unpaired = drv._rs.unpaired_frames
+    assert unpaired == 0
+    assert len(got) == fixtures.WARMUP_FRAMES + 12, "the warm-up frames come back too"
+    _check_sdk_frames(got[fixtures.WARMUP_FRAMES:], rec, "replay")
 
 
 def test_sdk_replay_pairs_by_timestamp_and_skips_a_colour_frame_without_depth(tmp_path):
     pytest.importorskip("pyrealsense2")
     rec = fixtures.write_sdk_recording(tmp_path / "gap.db3", count=4, seed=9, colour_only=(1,))
     with ReplayDriver(rec.path) as drv:
-        got = _read_to_end(drv)
-        assert drv._rs.unpaired_frames == 1
+        got = []
+        with pytest.raises(EndOfStream):
+            while True:
+                got.append(drv.read(2.0))
+        unpaired = drv._rs.unpaired_frames
+    assert unpaired == 1, "colour 1 has no depth frame"
+    got = got[fixtures.WARMUP_FRAMES:]
     assert [_recorded_index(f, rec) for f in got] == [0, 2, 3]
     _check_sdk_frames(got, rec, "replay", every=False)  # each with its own depth, not depth 2 with colour 1
 

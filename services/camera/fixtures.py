@@ -156,8 +156,8 @@ def write_sdk_recording(path: str | Path, count: int = 5, *, seed: int = 0,
             depths.append(np.full((depth_intrinsics.height, depth_intrinsics.width), constant_depth_mm + k,
                                   np.uint16))
         stamps.append(1000.0 + (k + WARMUP_FRAMES) * 1000.0 / fps)
-    # The SDK may lose the first frame of a stream (in the recorder or in the pipeline's
-    # syncer at playback start), so black warm-up frames go first; they are not returned.
+    # A pipeline playing the file may lose the first frames of a stream (it starts one sensor
+    # before the other), so black warm-up frames go first; tests skip them.
     warmup_color = np.zeros_like(colors[0]) if count else np.zeros((h, w, 3), np.uint8)
     warmup_depth = np.zeros((depth_intrinsics.height, depth_intrinsics.width), np.uint16)
     sequence: list[tuple[np.ndarray, np.ndarray | None, float]] = [

@@ -8,6 +8,8 @@ sensors directly, as librealsense's maintainers advise:
 
 - each sensor's callback puts its frames in a bounded queue; with real-time playback off the
   SDK's playback thread waits while a queue is full, so a slow reader loses nothing;
+- playback is paused while the sensors start: it begins with the first sensor started, and
+  the first frames of a sensor started later were lost (a whole pair now and then, under load);
 - colour and depth are paired by timestamp: the heads of the two queues form a pair when they
   are within half a frame period of each other (:func:`~.realsense.pair_tolerance_ms`), otherwise the older one has no partner and
   is counted in ``unpaired_frames`` and skipped;
@@ -90,10 +92,15 @@ class RsPlayback:
         self._peeked = {}
         self._queues = {"color": queue.Queue(QUEUE_FRAMES), "depth": queue.Queue(QUEUE_FRAMES)}
         self._sensors = []
-        for kind, (sensor, profile) in chosen.items():
+        for _kind, (sensor, profile) in chosen.items():
             sensor.open(profile)
-            sensor.start(lambda f, q=self._queues[kind]: self._enqueue(q, f))
             self._sensors.append(sensor)
+        # Playback begins when the first sensor starts: hold it until every callback is in place,
+        # or the first frames of the sensors started later are lost.
+        self._playback.pause()
+        for kind, (sensor, _profile) in chosen.items():
+            sensor.start(lambda f, q=self._queues[kind]: self._enqueue(q, f))
+        self._playback.resume()
 
     def _choose_profiles(self, rs: Any, device: Any) -> dict[str, tuple[Any, Any]]:
         chosen: dict[str, tuple[Any, Any]] = {}
