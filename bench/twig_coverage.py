@@ -5,7 +5,7 @@
 For every scene of a harvest run (``DIR`` holds ``seed<N>.jsonl`` attempt records, as written by
 ``pomona bench harvest``) with a hard contact on a branch, the planning scene is rebuilt offline
 the way the harvest builds it: the twin renders the orchestrator's observation poses (the start
-pose plus ``DEFAULT_VIEW_OFFSETS_RAD``), the scene update runs on each render with the twin's exact
+pose plus ``DEFAULT_VIEW_OFFSETS_RAD``, or ``--view-offsets``), the scene update runs on each render with the twin's exact
 labels (oracle: an upper bound on what the model gives), and the planner's scene memory fuses the
 updates. Then points along each hit branch segment's axis are compared with the scene's hard voxels.
 A point counts as covered when a voxel centre lies within half a voxel diagonal plus the segment's
@@ -38,8 +38,9 @@ def hit_branches(records: Path) -> dict[str, str]:
     return hits
 
 
-def rebuilt_scene(seed: int):
-    """The twin scene and the planning scene fused from its observation poses with oracle labels."""
+def rebuilt_scene(seed: int, view_offsets_rad: tuple[tuple[float, ...], ...] | None = None):
+    """The twin scene and the planning scene fused from its observation poses (default: the
+    orchestrator's ``DEFAULT_VIEW_OFFSETS_RAD``) with oracle labels."""
     from pomona.bench.planner import scene_config_for
     from pomona.common.messages import SimRequest
     from pomona.services.orchestrator.service import DEFAULT_VIEW_OFFSETS_RAD
@@ -53,7 +54,7 @@ def rebuilt_scene(seed: int):
     twin = Twin(sc, reachability=False)
     try:
         memory = SceneMemory()
-        for k, offset in enumerate(DEFAULT_VIEW_OFFSETS_RAD, start=1):
+        for k, offset in enumerate(view_offsets_rad or DEFAULT_VIEW_OFFSETS_RAD, start=1):
             twin.world.set_arm(np.asarray(START_JOINTS_RAD) + np.asarray(offset))
             render = twin.render(SimRequest("render", with_labels=True))
             update = run_scene_update(render.frame, segmentation_from_render(render), PerceptionConfig())
@@ -65,12 +66,13 @@ def rebuilt_scene(seed: int):
         twin.close()
 
 
-def coverage(seed: int, hits: dict[str, str]) -> list[dict]:
+def coverage(seed: int, hits: dict[str, str],
+             view_offsets_rad: tuple[tuple[float, ...], ...] | None = None) -> list[dict]:
     """One row per hit branch segment: its radius, the median distance of its axis points to the nearest
     hard voxel centre, and the fraction of those points the voxels cover."""
     from pomona.services.planner.scene import world_to_base
 
-    sc, scene = rebuilt_scene(seed)
+    sc, scene = rebuilt_scene(seed, view_offsets_rad)
     voxels = scene.hard_voxels_base_m
     branches = {b.name: b for b in sc.branches}
     rows = []
@@ -95,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="pomona bench twig_coverage", description=__doc__.split("\n")[0])
     p.add_argument("--records", required=True, help="folder of seed<N>.jsonl attempt records of a harvest run")
     p.add_argument("--seeds", help="only these seeds (default: every record file with a branch hit)")
+    p.add_argument("--view-offsets", help="observation poses as joint offsets 'a,b,c,d,e,f;...' (rad; default: the "
+                   "orchestrator's); the harvest run's own, to rebuild its scene")
     p.add_argument("--out", help="write the rows and the summary as JSON here")
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "osmesa")
@@ -103,6 +107,11 @@ def main(argv: list[str] | None = None) -> int:
     if not files:
         raise SystemExit(f"no seed<N>.jsonl records in {folder}")
     wanted = set(parse_seeds(args.seeds)) if args.seeds else None
+    view_offsets = None
+    if args.view_offsets:
+        from pomona.services.orchestrator.service import parse_view_offsets
+
+        view_offsets = parse_view_offsets(args.view_offsets)
     rows: list[dict] = []
     for f in files:
         seed = int(f.stem.removeprefix("seed"))
@@ -110,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         hits = hit_branches(f)
         if hits:
-            rows += coverage(seed, hits)
+            rows += coverage(seed, hits, view_offsets)
             print(f"seed {seed}: {len(hits)} branch segments hit", flush=True)
     cov = np.array([r["covered"] for r in rows])
     summary = {"segments": len(rows), "not_covered": int((cov == 0).sum()), "fully_covered": int((cov == 1).sum()),

@@ -69,6 +69,22 @@ def _seg_point_dist(p0: np.ndarray, p1: np.ndarray, c: np.ndarray) -> float:
     return float(np.linalg.norm(p0 + t * d - c))
 
 
+TRELLIS_CLEARANCE_M = 0.002  # least gap between an apple and a wire or the pole
+
+
+def _touches_trellis(apple: Apple, wires: list[Wire], poles: list[Pole]) -> bool:
+    c = np.asarray(apple.centre_m)
+    reach = apple.radius_m + TRELLIS_CLEARANCE_M
+    if any(_seg_point_dist(np.asarray(w.p0_m), np.asarray(w.p1_m), c) < reach + w.radius_m for w in wires):
+        return True
+    for pole in poles:
+        base = np.asarray(pole.base_m)
+        top = base + np.array([0.0, 0.0, pole.height_m])
+        if _seg_point_dist(base, top, c) < reach + pole.radius_m:
+            return True
+    return False
+
+
 def _rgb_from_hsv(h: float, s: float, v: float) -> tuple[float, float, float]:
     i = int(h * 6.0) % 6
     f = h * 6.0 - int(h * 6.0)
@@ -262,6 +278,10 @@ def generate_scene(seed: int, *, n_apples: tuple[int, int] = N_APPLES, leaf_dens
     poles = [Pole("pole_0", (px, y_row, 0.0), b.r(2.4, 2.8), 0.03 if iron else b.r(0.05, 0.065),
                   "iron" if iron else "wood",
                   (0.45, 0.46, 0.48, 1.0) if iron else (b.r(0.40, 0.5), b.r(0.30, 0.36), b.r(0.20, 0.25), 1.0))]
+    # The trellis is placed after the apples: drop any apple it passes through (a wire threading
+    # an apple, an apple grown into the pole). Nothing else changes: no random draw is made, and
+    # the other apples keep their ids.
+    apples = [a for a in apples if not _touches_trellis(a, wires, poles)]
     # background and light
     far = [FarTree((float(x), y_row + b.r(2.6, 3.6), b.r(1.2, 1.6)), (b.r(0.5, 0.8), b.r(0.4, 0.6), b.r(1.0, 1.4)),
                    (*_rgb_from_hsv(b.r(0.22, 0.32), b.r(0.5, 0.8), b.r(0.18, 0.35)), 1.0))

@@ -17,11 +17,16 @@ def test_hit_branches_reads_the_hard_branch_contacts_of_a_record_file(tmp_path):
     assert twig_coverage.hit_branches(rec) == {"tree0_s61": "to_pregrasp"}
 
 
+SESSION4_VIEWS = ((0.0,) * 6, (0.0, 0.0, 0.0, 0.4, 0.0, 0.0), (-0.6, 0.0, 0.0, 0.0, 0.0, 0.0),
+                  (0.0, 0.0, 0.0, 0.0, -0.4, 0.0))
+
+
 @pytest.mark.slow
 def test_coverage_tells_a_twig_the_views_saw_from_one_they_did_not():
-    """Seed 1070, rebuilt from the 4 observation poses with the twin's labels: twig tree0_s19 (3 mm
-    radius) is in the scene over its whole length, tree0_s61 (hit in a session-4 harvest) nowhere."""
-    rows = {r["branch"]: r for r in twig_coverage.coverage(1070, {"tree0_s19": "x", "tree0_s61": "to_pregrasp"})}
+    """Seed 1070, rebuilt from session 4's 4 observation poses with the twin's labels: twig tree0_s19
+    (3 mm radius) is in the scene over its whole length, tree0_s61 (hit in a session-4 harvest) nowhere."""
+    rows = {r["branch"]: r for r in twig_coverage.coverage(1070, {"tree0_s19": "x", "tree0_s61": "to_pregrasp"},
+                                                           SESSION4_VIEWS)}
     assert rows["tree0_s19"]["covered"] == 1.0 and rows["tree0_s19"]["median_distance_mm"] < 10
     assert rows["tree0_s61"]["covered"] == 0.0 and rows["tree0_s61"]["median_distance_mm"] > 50
     with pytest.raises(ValueError, match="does not have"):

@@ -6,6 +6,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pomona.sim  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
 import pytest
 from pomona.common.messages import PixelClass
@@ -51,6 +52,26 @@ def test_generated_content(scene7):
                for i, a in enumerate(s.apples) for b in s.apples[i + 1:])
     n_geoms = mjcf.build_model(s).model.ngeom
     assert 1000 <= n_geoms <= 3500, n_geoms
+
+
+def _segment_distance(p0, p1, c) -> float:
+    p0, p1, c = (np.asarray(v, float) for v in (p0, p1, c))
+    t = np.clip(np.dot(c - p0, p1 - p0) / np.dot(p1 - p0, p1 - p0), 0.0, 1.0)
+    return float(np.linalg.norm(p0 + t * (p1 - p0) - c))
+
+
+@pytest.mark.parametrize("seed", [1004, 1009, 1019])  # each had apples threaded on a wire or inside the pole
+def test_no_apple_touches_the_trellis(seed):
+    s = generate_scene(seed)
+    for a in s.apples:
+        for w in s.wires:
+            assert _segment_distance(w.p0_m, w.p1_m, a.centre_m) >= a.radius_m + w.radius_m, (a.apple_id, w.name)
+        for p in s.poles:
+            top = (p.base_m[0], p.base_m[1], p.base_m[2] + p.height_m)
+            assert _segment_distance(p.base_m, top, a.centre_m) >= a.radius_m + p.radius_m, (a.apple_id, p.name)
+    ids = [a.apple_id for a in s.apples]
+    assert len(set(ids)) == len(ids)
+    assert max(ids) >= len(ids), "the apples left keep their ids, so some ids are missing"
 
 
 def test_json_round_trip(scene7, tmp_path):

@@ -65,15 +65,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # Observation poses as joint offsets from the start pose (rad), in the order they are visited.
-# Chosen greedily by how many reachable apples they show that earlier views do not, on held-out
-# twin seeds 1090-1097 (never used by the harvest benchmark); see docs/ARM.md.
-# Reachable apples seen (>= 200 px) over those 8 scenes: start pose 18 of 68, +view 2: 32, +view 3: 35,
-# +view 4: 38 (a fifth view added 1).
+# Chosen greedily by `pomona bench views --seeds 1090-1097` (held-out twin seeds the harvest
+# benchmark does not use; see docs/ARM.md): each next view adds the most reachable apples seen
+# (>= 200 px) that earlier views do not show. The two looking down at the canopy front are camera
+# poses solved by IK (bench/views.py: CAMERA_TARGETS). Reachable apples seen over those 8 scenes
+# (67): start pose 18, +view 2: 56, +view 3: 60, +view 4: 62. The views before session 5 (start, wrist
+# roll joint_4 +0.4, base pan joint_1 -0.6, wrist pitch joint_5 -0.4) showed 38.
 DEFAULT_VIEW_OFFSETS_RAD: tuple[tuple[float, ...], ...] = (
     (0.0, 0.0, 0.0, 0.0, 0.0, 0.0),  # the thesis's start pose
-    (0.0, 0.0, 0.0, 0.4, 0.0, 0.0),  # wrist roll (joint_4 +0.4)
+    (-1.18, -0.21, -1.22, 1.52, 0.8, -0.74),  # camera at (0, -0.05, 1.35) m, 35 deg down, at the row
+    (-0.77, -0.05, -0.95, 1.63, 0.43, -0.74),  # the same point, 20 deg down, 30 deg to -x
     (-0.6, 0.0, 0.0, 0.0, 0.0, 0.0),  # base pan (joint_1 -0.6)
-    (0.0, 0.0, 0.0, 0.0, -0.4, 0.0),  # wrist pitch (joint_5 -0.4)
 )
 
 
