@@ -20,7 +20,10 @@ Definitions (thesis section 6.2.2, table 6.6):
   = 60 / (motion + scene update / apples detected per scene update) (all apples of one update
   are picked; the thesis's 5.3252 implies 5.3 apples per inference);
 - success: placed / attempts (the thesis's 79.2 %), placed / attempts that moved the arm (a
-  detected apple out of reach costs an attempt that only plans), and placed / reachable apples;
+  detected apple out of reach costs an attempt that only plans), and the twin's reachable apples
+  placed / its reachable apples (an apple the twin calls unreachable that was placed anyway is
+  counted apart, as ``placed_unreachable``, not in the success rate: before 2026-12-17 it was
+  counted in, which put 1-7 points on the rate);
 - hard collision rate: attempts with at least one hard contact / attempts (also over the attempts
   in which the arm moved: a failed plan moves nothing and cannot collide);
 - repeatability: the std of the estimated centre of the same true apple over its attempts.
@@ -62,6 +65,7 @@ class SceneRun:
     attempts: list[dict[str, Any]]
     wall_s: float
     error: str = ""
+    reachable_ids: tuple[int, ...] | None = None  # the twin's reachable apple ids (None: not recorded)
 
 
 def _q(values: list[float], q: float) -> float | None:
@@ -115,6 +119,12 @@ def metrics(runs: list[SceneRun]) -> dict[str, Any]:
     for a in att:
         outcomes[a["outcome"]] = outcomes.get(a["outcome"], 0) + 1
     n_placed = len(placed)
+    if any(r.reachable_ids is None for r in runs if r.reachable):
+        missing = [r.scene for r in runs if r.reachable and r.reachable_ids is None]
+        raise ValueError(f"metrics: scenes {missing} have reachable apples but no reachable_ids "
+                         "(which apples the twin calls reachable); re-run or aggregate them from their files")
+    placed_reachable = sum(1 for r in runs for a in r.attempts if a.get("placed")
+                           and a.get("true_apple_id") is not None and int(a["true_apple_id"]) in (r.reachable_ids or ()))
     return {
         "scenes": len(runs),
         "scene_errors": [f"{r.scene}: {r.error}" for r in runs if r.error],
@@ -124,7 +134,9 @@ def metrics(runs: list[SceneRun]) -> dict[str, Any]:
         "reachable": reachable,
         "outcomes": outcomes,
         "success_rate_attempts": n_placed / len(att) if att else None,
-        "success_rate_reachable": n_placed / reachable if reachable else None,
+        "success_rate_reachable": placed_reachable / reachable if reachable else None,
+        "placed_reachable": placed_reachable,
+        "placed_unreachable": n_placed - placed_reachable,
         "success_rate_moving": n_placed / len(moving) if moving else None,
         "hard_collision_rate": sum(1 for a in att if int(a.get("hard_contacts", 0)) > 0) / len(att) if att else None,
         "hard_collision_rate_moving": (sum(1 for a in moving if int(a.get("hard_contacts", 0)) > 0) / len(moving)
@@ -185,6 +197,8 @@ def markdown_table(results: dict[str, dict[str, Any]]) -> str:
     row("success rate [% of attempts that moved the arm]", "—", "",
         lambda r: _fmt(r.get("success_rate_moving"), "{:.1f}", 100))
     row("success rate [% of reachable apples]", "—", "≥ 95", lambda r: _fmt(r["success_rate_reachable"], "{:.1f}", 100))
+    row("placed apples the twin calls unreachable (not in the rate above)", "—", "",
+        lambda r: str(r.get("placed_unreachable", "—")))
     row("apple position error vs truth, median / p90 [mm]", "— (no ground truth)", "",
         lambda r: f"{_fmt(r['position_error_mm']['median'], '{:.1f}')} / {_fmt(r['position_error_mm']['p90'], '{:.1f}')}")
     rep = T["repeatability_std_cm"]
@@ -291,7 +305,7 @@ def run_scene(scene: str, *, seed: int | None, scene_file: str | None, mode: str
     stack = Stack(cfg)
     t0 = time.monotonic()
     stack.start()
-    error, n_apples, reachable = "", 0, 0
+    error, n_apples, reachable, reachable_ids = "", 0, 0, ()
     try:
         missing = stack.wait_healthy(timeout_s=180.0)
         if missing:
@@ -300,7 +314,8 @@ def run_scene(scene: str, *, seed: int | None, scene_file: str | None, mode: str
 
         gt = query(stack._session, stack.ks.sim_ground_truth, SimRequest(action="ground_truth"), SimGroundTruth, 10.0)
         n_apples = len(gt.apples)
-        reachable = sum(1 for a in gt.apples if a.reachable)
+        reachable_ids = tuple(a.apple_id for a in gt.apples if a.reachable)
+        reachable = len(reachable_ids)
         if stack.wait_healthy(["orchestrator"], 60.0):
             raise RuntimeError("the orchestrator did not come up")
         query(stack._session, stack.ks.orchestrator_command, OrchestratorCommand("start"), OrchestratorReply, 10.0)
@@ -317,22 +332,22 @@ def run_scene(scene: str, *, seed: int | None, scene_file: str | None, mode: str
     summary = json.loads(summary_file.read_text()) if summary_file.exists() else {}
     if not error and summary.get("final_state") not in ("DONE", None):
         error = f"orchestrator ended in {summary.get('final_state')}: {summary.get('detail')}"
-    run = SceneRun(scene, n_apples, reachable, summary, attempts, time.monotonic() - t0, error)
+    run = SceneRun(scene, n_apples, reachable, summary, attempts, time.monotonic() - t0, error, reachable_ids)
     _write_meta(out, run)
     return run
 
 
 def _write_meta(out: Path, run: SceneRun) -> None:
     meta = {"scene": run.scene, "apples": run.n_apples, "reachable": run.reachable, "wall_s": run.wall_s,
-            "error": run.error}
+            "error": run.error, "reachable_ids": list(run.reachable_ids or ())}
     (out / f"{run.scene}.meta.json").write_text(json.dumps(meta))
 
 
 def load_runs(mode_dir: Path) -> list[SceneRun]:
     """The finished scenes of an interrupted or earlier run, from its files (``--aggregate``).
 
-    Scenes without a ``.meta.json`` (runs before it was written) get their apple and reachable
-    counts from the twin's scene (generated seeds only)."""
+    Scenes whose ``.meta.json`` is missing, or lacks ``reachable_ids`` (runs before 2026-12-17), get
+    their apple counts and reachable ids from the twin's scene (generated seeds only)."""
     from pomona.services.orchestrator.records import read_attempts
 
     runs = []
@@ -342,26 +357,33 @@ def load_runs(mode_dir: Path) -> list[SceneRun]:
         records = mode_dir / f"{scene}.jsonl"
         attempts = read_attempts(records) if records.exists() else []
         meta_file = mode_dir / f"{scene}.meta.json"
-        if meta_file.exists():
-            meta = json.loads(meta_file.read_text())
-        else:
+        meta: dict[str, Any] = json.loads(meta_file.read_text()) if meta_file.exists() else {
+            "wall_s": float(summary.get("stats", {}).get("wall_s", 0.0)), "error": ""}
+        if "reachable_ids" not in meta:
             if not scene.startswith("seed"):
-                raise SystemExit(f"{meta_file} is missing and {scene!r} is not a generated seed")
-            meta = {"apples": -1, "reachable": -1, "wall_s": float(summary.get("stats", {}).get("wall_s", 0.0)),
-                    "error": ""}
-            from pomona.sim.generate import generate_scene
-            from pomona.sim.server import Twin
-
-            twin = Twin(generate_scene(int(scene[4:])))
-            meta["apples"] = len(twin.world.reachable)
-            meta["reachable"] = sum(bool(v) for v in twin.world.reachable.values())
-            twin.close()
+                raise SystemExit(f"{meta_file}: no reachable_ids (which apples the twin calls reachable), and "
+                                 f"{scene!r} is not a generated seed to recompute them from; re-run this scene")
+            meta.update(_twin_reachability(int(scene[4:])))
         error = meta.get("error", "")
         if not error and summary.get("final_state") != "DONE":
             error = f"orchestrator ended in {summary.get('final_state')}: {summary.get('detail')}"
-        runs.append(SceneRun(scene, int(meta["apples"]), int(meta["reachable"]), summary, attempts,
-                             float(meta.get("wall_s", 0.0)), error))
+        ids = tuple(int(i) for i in meta["reachable_ids"])
+        runs.append(SceneRun(scene, int(meta["apples"]), len(ids), summary, attempts,
+                             float(meta.get("wall_s", 0.0)), error, ids))
     return runs
+
+
+def _twin_reachability(seed: int) -> dict[str, Any]:
+    """Apple count and reachable apple ids of a generated scene, as the twin judges them."""
+    from pomona.sim.generate import generate_scene
+    from pomona.sim.server import Twin
+
+    twin = Twin(generate_scene(seed))
+    try:
+        return {"apples": len(twin.world.reachable),
+                "reachable_ids": sorted(int(k) for k, v in twin.world.reachable.items() if v)}
+    finally:
+        twin.close()
 
 
 def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, order: str, time_factor: float,
@@ -426,8 +448,8 @@ def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, ord
             summary = json.loads(summary_file.read_text()) if summary_file.exists() else {}
             if not error and summary.get("final_state") != "DONE":
                 error = f"orchestrator ended in {summary.get('final_state')}: {summary.get('detail')}"
-            runs.append(SceneRun(scene, len(gt.apples), sum(1 for a in gt.apples if a.reachable), summary, attempts,
-                                 time.monotonic() - t0, error))
+            ids = tuple(a.apple_id for a in gt.apples if a.reachable)
+            runs.append(SceneRun(scene, len(gt.apples), len(ids), summary, attempts, time.monotonic() - t0, error, ids))
             _write_meta(out, runs[-1])
             if progress is not None:
                 progress(runs)

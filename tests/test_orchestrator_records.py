@@ -105,9 +105,10 @@ def test_metrics_follow_the_thesis_definitions():
     summary = {"stats": {"robot_s": 20.0, "planning_s": 1.0,
                          "scene_updates": [{"update_ms": 100.0, "n_apples": 3}, {"update_ms": 200.0, "n_apples": 0}]}}
     atts = [_att(True, 4.0), _att(True, 6.0, true_id=2), _att(False, 1.0, hard=1, est=(0.32, 0.5, 0.6))]
-    m = harvest.metrics([harvest.SceneRun("s", 5, 4, summary, atts, 30.0)])
+    m = harvest.metrics([harvest.SceneRun("s", 5, 4, summary, atts, 30.0, reachable_ids=(1, 2, 3, 4))])
     assert m["attempts"] == 3 and m["placed"] == 2 and m["reachable"] == 4
     assert m["success_rate_attempts"] == pytest.approx(2 / 3) and m["success_rate_reachable"] == pytest.approx(0.5)
+    assert m["placed_reachable"] == 2 and m["placed_unreachable"] == 0
     assert m["hard_collision_rate"] == pytest.approx(1 / 3) and m["soft_contacts"] == 3
     assert m["motion_time_s"]["mean"] == pytest.approx(5.0) and m["motion_time_s"]["std"] == pytest.approx(np.std([4, 6], ddof=1))
     assert m["scene_update_ms"]["median"] == pytest.approx(150.0)
@@ -122,6 +123,18 @@ def test_metrics_follow_the_thesis_definitions():
     assert "success rate [% of attempts] | 79.21 |" in table
 
 
+def test_success_counts_only_the_apples_the_twin_calls_reachable():
+    summary = {"stats": {"scene_updates": [{"update_ms": 100.0, "n_apples": 2}]}}
+    # apple 7 is placed but the twin calls it unreachable: placed, yet not a success on a reachable apple
+    atts = [_att(True, 4.0, true_id=1), _att(True, 5.0, true_id=7), _att(False, 1.0, true_id=2)]
+    m = harvest.metrics([harvest.SceneRun("s", 9, 3, summary, atts, 10.0, reachable_ids=(1, 2, 3))])
+    assert m["placed"] == 2 and m["placed_reachable"] == 1 and m["placed_unreachable"] == 1
+    assert m["success_rate_reachable"] == pytest.approx(1 / 3)
+    assert "| placed apples the twin calls unreachable (not in the rate above) | — |  | 1 |" in harvest.markdown_table({"model": m})
+    with pytest.raises(ValueError, match="reachable_ids"):
+        harvest.metrics([harvest.SceneRun("s", 9, 3, summary, atts, 10.0)])
+
+
 def test_thesis_grasping_rate_definitions_reproduce_its_table():
     t = harvest.THESIS
     lower = 60 / (t["motion_time_s"]["mean"] + t["scene_update_s"]["mean"])
@@ -133,7 +146,7 @@ def test_thesis_grasping_rate_definitions_reproduce_its_table():
 def test_plots_are_written(tmp_path):
     summary = {"stats": {"robot_s": 8.0, "planning_s": 0.2, "scene_updates": [{"update_ms": 100.0, "n_apples": 2}]}}
     atts = [_att(True, 4.0), _att(True, 5.0)]
-    m = harvest.metrics([harvest.SceneRun("s", 2, 2, summary, atts, 10.0)])
+    m = harvest.metrics([harvest.SceneRun("s", 2, 2, summary, atts, 10.0, reachable_ids=(1, 2))])
     files = harvest.plots({"oracle": m}, {"oracle": atts}, tmp_path)
     for f in files:
         assert (tmp_path / f).stat().st_size > 1000
