@@ -99,6 +99,25 @@ def test_branch_points_are_extruded_behind_their_surface_along_the_ray():
         PerceptionConfig(hard_shadow_m=-0.01)
 
 
+def test_branch_labels_on_a_fitted_apple_leave_the_hard_cloud():
+    """The model labels some apple pixels as branch; on a fitted apple's surface they are the apple."""
+    frame, seg, t_world_cam = _scene()
+    c_world, r = frames.transform_points(t_world_cam, SPHERES_CAM[0][0]), SPHERES_CAM[0][1]
+    ys, xs = np.nonzero(seg.instance_map == 0)
+    patch = (xs < np.percentile(xs, 25))  # a quarter of apple 0 labelled branch
+    seg.class_map[ys[patch], xs[patch]] = PixelClass.BRANCH
+    seg.instance_map[ys[patch], xs[patch]] = -1
+    seg.class_map[200:240, :40] = PixelClass.BRANCH  # and a real branch on the back wall
+    on = run_scene_update(frame, seg, PerceptionConfig(voxel_m=0.005))
+    off = run_scene_update(frame, seg, PerceptionConfig(voxel_m=0.005, apple_surface_clear_m=-1.0))
+    det = next(d for d in on.detections if d.apple_id == 0)
+    assert np.linalg.norm(det.centre_world_m - c_world) < 0.004
+    near = [np.linalg.norm(o.clouds_world[PixelClass.BRANCH].xyz_m - c_world, axis=1) < r + 0.005 for o in (on, off)]
+    assert near[1].sum() > 50 and near[0].sum() == 0  # the mislabelled surface (and its shadow) is gone
+    far_on, far_off = (int((~n).sum()) for n in near)
+    assert far_on == far_off > 0  # the wall's branch band is kept, point for point
+
+
 def test_robust_beats_baseline_on_flying_pixels():
     frame, seg, t_world_cam = _scene(dilate_px=3)
     out = run_scene_update(frame, seg, PerceptionConfig(apple_erosion_px=0))

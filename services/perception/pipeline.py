@@ -57,6 +57,9 @@ class PerceptionConfig:
     # and not a paper-thin shell (0 = off, the thesis). Wires (2 mm) and apples are not extruded.
     hard_shadow_m: float = 0.02
     hard_shadow_step_m: float = 0.01
+    # hard points within a detected apple's fitted radius + this of its centre are the apple's own surface
+    # mislabelled (see run_scene_update) and are dropped before the extrusion; < 0 = off (keep them all)
+    apple_surface_clear_m: float = 0.005
     # clouds to build; the background (sky, grass, far trees) is left out by default as in the
     # thesis (the planner ignores it; the label image still carries it)
     cloud_classes: tuple[PixelClass, ...] = (PixelClass.LEAVES, PixelClass.APPLE, PixelClass.BRANCH,
@@ -207,6 +210,23 @@ def estimate_apple(points_cam: np.ndarray, t_world_cam: np.ndarray, tool_origin_
     return out
 
 
+def _on_fitted_apples(xyz_cam: np.ndarray, grp: np.ndarray, detections: list[AppleDetection],
+                      t_world_cam: np.ndarray, clear_m: float) -> np.ndarray:
+    """Mask of the hard (branch, wire) points within a detected apple's radius + ``clear_m`` of its centre."""
+    hard = np.flatnonzero((grp == int(PixelClass.BRANCH)) | (grp == int(PixelClass.METAL_WIRE)))
+    out = np.zeros(grp.shape, dtype=bool)
+    if clear_m < 0 or hard.size == 0 or not detections:
+        return out
+    t_cam_world = frames.invert(t_world_cam)
+    p = xyz_cam[hard].astype(np.float64)
+    near = np.zeros(hard.size, dtype=bool)
+    for det in detections:
+        c = t_cam_world[:3, :3] @ det.centre_world_m + t_cam_world[:3, 3]
+        near |= np.sum((p - c) ** 2, axis=1) <= (det.radius_m + clear_m) ** 2
+    out[hard[near]] = True
+    return out
+
+
 def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig = PerceptionConfig(),
                      *, detection_method_label: str | None = None) -> SceneUpdate:
     """Masks, clouds and apples of one frame. Raises :class:`BadFrameError` for an unusable frame.
@@ -242,31 +262,9 @@ def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig 
         group[am.flat_indices()] = n_base + k
     xyz_cam, idx = deproject_depth(frame.depth, frame.depth_scale_m, (group >= 0).reshape(h, w), intr, cfg.depth)
     grp = group[idx]
-    xyz_cloud, grp_cloud = extrude_along_rays(xyz_cam, grp, int(PixelClass.BRANCH), cfg.hard_shadow_m,
-                                              cfg.hard_shadow_step_m)
-    xyz_world = xyz_cloud @ t_world_cam[:3, :3].T.astype(np.float32) + t_world_cam[:3, 3].astype(np.float32)
-    t2 = time.perf_counter()
-
-    # ---- per-class clouds, voxel-downsampled in world (camera clouds: the same voxels mapped back)
-    vox = voxel_downsample(xyz_world, cfg.voxel_m, grp_cloud)
-    inst_of_group = np.array([-1] * n_base + [am.instance_id for am in masks.apples], dtype=np.int64)
-    cls_of_group = np.array(list(range(n_base)) + [int(PixelClass.APPLE)] * len(masks.apples), dtype=np.int64)
-    v_cls = cls_of_group[vox.group]
-    v_inst = inst_of_group[vox.group]
-    t_cam_world = frames.invert(t_world_cam)
-    clouds_world: dict[PixelClass, LabeledPointCloud] = {}
-    clouds_camera: dict[PixelClass, LabeledPointCloud] = {}
-    for cls in PixelClass:  # a class left out of cfg.cloud_classes gets an empty cloud
-        sel = v_cls == int(cls)
-        clouds_world[cls] = _cloud(frame, WORLD_FRAME, vox.xyz[sel], cls, v_inst[sel])
-        if cfg.camera_clouds:
-            xyz_c = vox.xyz[sel].astype(np.float64) @ t_cam_world[:3, :3].T + t_cam_world[:3, 3]
-            clouds_camera[cls] = _cloud(frame, CAMERA_FRAME, xyz_c, cls, v_inst[sel])
-    t3 = time.perf_counter()
-    timings["deprojection"] = 1e3 * (t3 - t1)
-    timings["deprojection_points"] = 1e3 * (t2 - t1)
 
     # ---- apples: fit on the full-resolution optical-frame points of each eroded mask
+    ta = time.perf_counter()
     t_cam_tool = camera_to_tool_transform()
     t_world_tool = t_world_cam @ t_cam_tool
     tool_origin_cam = t_cam_tool[:3, 3]
@@ -312,8 +310,38 @@ def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig 
             petiole_radius_m=cfg.petiole.radius_m,
         ))
     detections = ap.order_detections(detections, cfg.queue_order)
+    # hard labels on the surface of a fitted apple are that apple (a branch cannot pass through it): the
+    # model labels about 2 % of apple pixels as branch, and their points, pushed back along the ray, put
+    # hard voxels around and inside the apple that block every approach to it
+    keep = ~_on_fitted_apples(xyz_cam, grp, detections, t_world_cam, cfg.apple_surface_clear_m)
+    t_apples = time.perf_counter() - ta
+    timings["apples"] = 1e3 * t_apples
+
+    xyz_cloud, grp_cloud = extrude_along_rays(xyz_cam[keep], grp[keep], int(PixelClass.BRANCH), cfg.hard_shadow_m,
+                                              cfg.hard_shadow_step_m)
+    xyz_world = xyz_cloud @ t_world_cam[:3, :3].T.astype(np.float32) + t_world_cam[:3, 3].astype(np.float32)
+    t2 = time.perf_counter()
+
+    # ---- per-class clouds, voxel-downsampled in world (camera clouds: the same voxels mapped back)
+    vox = voxel_downsample(xyz_world, cfg.voxel_m, grp_cloud)
+    inst_of_group = np.array([-1] * n_base + [am.instance_id for am in masks.apples], dtype=np.int64)
+    cls_of_group = np.array(list(range(n_base)) + [int(PixelClass.APPLE)] * len(masks.apples), dtype=np.int64)
+    v_cls = cls_of_group[vox.group]
+    v_inst = inst_of_group[vox.group]
+    t_cam_world = frames.invert(t_world_cam)
+    clouds_world: dict[PixelClass, LabeledPointCloud] = {}
+    clouds_camera: dict[PixelClass, LabeledPointCloud] = {}
+    for cls in PixelClass:  # a class left out of cfg.cloud_classes gets an empty cloud
+        sel = v_cls == int(cls)
+        clouds_world[cls] = _cloud(frame, WORLD_FRAME, vox.xyz[sel], cls, v_inst[sel])
+        if cfg.camera_clouds:
+            xyz_c = vox.xyz[sel].astype(np.float64) @ t_cam_world[:3, :3].T + t_cam_world[:3, 3]
+            clouds_camera[cls] = _cloud(frame, CAMERA_FRAME, xyz_c, cls, v_inst[sel])
+    t3 = time.perf_counter()
+    timings["deprojection"] = 1e3 * (t3 - t1 - t_apples)
+    timings["deprojection_points"] = 1e3 * (t2 - t1 - t_apples)
+
     t4 = time.perf_counter()
-    timings["apples"] = 1e3 * (t4 - t3)
     labels = label_image(frame, seg, cfg.label_stride)
     timings["labels"] = 1e3 * (time.perf_counter() - t4)
     return SceneUpdate(frame.seq, frame.stamp_ns, clouds_world, clouds_camera, detections, estimates, labels,
