@@ -283,6 +283,23 @@ def test_scene_update_failure_is_retried_then_fails_the_machine():
     assert m.phase == Phase.FAILED and "INIT/update failed 3 times" in m.detail
 
 
+def test_a_failed_plan_home_is_retried_with_its_retry_count_then_fails_the_machine():
+    m = Machine(config=FsmConfig(max_step_retries=2))
+    m, c = step(m, Start(t_s=0.0))
+    m, c = step(m, GripperDone(cid=m.pending, ok=True, t_s=0.1))
+    retries = []
+    for k in range(3):
+        assert m.phase == Phase.HOME and isinstance(c[0], PlanHome)
+        retries.append(c[0].retry)
+        m, c = step(m, PlanDone(cid=m.pending, ok=False, error="timeout", message="no path", t_s=1.0 + k))
+    assert retries == [0, 1, 2]  # the runner gives each retry a larger budget
+    assert m.phase == Phase.FAILED and "HOME/plan failed 3 times" in m.detail
+    # a success resets the count: the next plan home starts again at retry 0
+    w = World([apple(1)])
+    run(w)
+    assert {c.retry for c in w.log if isinstance(c, PlanHome)} == {0}
+
+
 def test_max_scene_updates_bounds_the_run():
     w = World([apple(1)], grasp_fail={1: 99})
     m, _ = run(w, FsmConfig(max_scene_updates=2, max_failures_per_apple=10))

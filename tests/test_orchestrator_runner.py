@@ -15,8 +15,16 @@ import pytest
 from kortex_fake import FakeBase, pb
 from pomona.common import robot_description as rd
 from pomona.common.keys import KeySpace
-from pomona.common.messages import FsmState, Heartbeat, OrchestratorCommand, OrchestratorReply
-from pomona.common.transport import fetch_latest, open_session, query, subscribe
+from pomona.common.messages import (
+    FsmState,
+    Heartbeat,
+    OrchestratorCommand,
+    OrchestratorReply,
+    PlanError,
+    PlanReply,
+    PlanRequest,
+)
+from pomona.common.transport import fetch_latest, open_session, query, serve, subscribe
 from pomona.services.arm.drivers import kortex
 from pomona.services.arm.service import ArmService
 from pomona.services.orchestrator import fsm
@@ -61,6 +69,33 @@ def test_with_only_the_arm_up_setup_and_home_run_then_a_silent_perception_fails_
     assert "no reply within" in m.detail or "timeout" in m.detail
     assert ("SendGripperCommand" in base.names())  # SETUP opened the gripper through the real arm service
     assert [s for s in dict.fromkeys(states)] == ["IDLE", "SETUP", "HOME", "INIT", "FAILED"]
+
+
+def test_a_failed_plan_home_is_retried_with_a_doubled_planning_budget(sessions):
+    server, client = sessions
+    ks = KeySpace(f"t{os.getpid()}run{next(_n)}")
+    home = np.array(rd.NAMED_POSES["home"])
+    base = FakeBase(angles_deg=kortex.rad_to_kortex_deg(home))
+    arm = ArmService(server, ks, kortex.KortexDriver(base, pb, sleep=lambda s: None))
+    arm.start()
+    budgets: list[float] = []
+
+    def refuse(req: PlanRequest) -> PlanReply:  # a planner that never finds a way home
+        budgets.append(req.timeout_s)
+        return PlanReply(req.request_id, success=False, error=PlanError.TIMEOUT, message="no path")
+
+    planner = serve(server, ks.planner_plan, PlanRequest, refuse)
+    # view 0 away from where the arm stands, so the first HOME has to plan
+    runner = _runner(client, ks, required=("arm",), plan_timeout_s=0.5,
+                     view_offsets_rad=((0.1, 0.0, 0.0, 0.0, 0.0, 0.0),))
+    try:
+        m = runner.run()
+    finally:
+        runner.close()
+        planner.undeclare()
+        arm.close()
+    assert m.phase == fsm.Phase.FAILED and "HOME/plan failed 2 times" in m.detail and "no path" in m.detail
+    assert budgets == [0.5, 1.0]
 
 
 def test_commands_start_pause_stop_and_latched_state(sessions):

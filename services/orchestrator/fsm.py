@@ -260,10 +260,12 @@ class CloseGripper(Command):
 
 @dataclass(frozen=True)
 class PlanHome(Command):
-    """Plan to observation pose ``view`` (0: the start pose)."""
+    """Plan to observation pose ``view`` (0: the start pose). ``retry``: how many times this plan has
+    failed just before (the runner gives each retry a larger planning budget)."""
 
     cid: int
     view: int = 0
+    retry: int = 0
 
 
 @dataclass(frozen=True)
@@ -435,8 +437,8 @@ def enter(m: Machine, phase: Phase, t_s: float = 0.0) -> Step:
     if phase == Phase.SETUP:
         return _issue(m, Phase.SETUP, "open", OpenGripper)
     if phase == Phase.HOME:
-        view = m.view
-        return _issue(m, Phase.HOME, "plan", lambda c: PlanHome(c, view))
+        view, retry = m.view, m.step_retries
+        return _issue(m, Phase.HOME, "plan", lambda c: PlanHome(c, view, retry))
     if phase == Phase.INIT:
         if m.scene_updates >= m.config.max_scene_updates:
             return _halt(m, Phase.DONE, f"stopped after {m.scene_updates} scene updates (max_scene_updates)"), []

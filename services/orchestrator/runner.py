@@ -100,6 +100,9 @@ class RunnerConfig:
     speed_scale: float = 0.8
     planner: str = "RRTConnect"
     plan_timeout_s: float = 2.0  # the planner's own budget per request
+    # a failed plan home is retried with this budget times 2 per earlier failure, at most 4x: the arm
+    # can end a failed try deep in the canopy, where RRT-Connect needs longer than 2 s to get out
+    home_retry_budget_max_factor: float = 4.0
     heartbeat_period_s: float = 0.1
     heartbeat_timeout_s: float = 2.0
     autostart: bool = True
@@ -343,8 +346,9 @@ class Runner:
             # held: name the apple, with a held sphere of 1 mm (0 would mean "the apple's radius")
             after_try = {} if self._tried_apple_id is None else {
                 "apple_id": self._tried_apple_id, "options": {"held_apple_radius_m": NO_HELD_APPLE_RADIUS_M}}
+            budget_s = self.cfg.plan_timeout_s * min(2.0 ** c.retry, self.cfg.home_retry_budget_max_factor)
             return self._plan(c, "home", PlanRequest(self._rid(c), start, target_kind="joints", joints_rad=goal,
-                                                     planner=self.cfg.planner, timeout_s=self.cfg.plan_timeout_s,
+                                                     planner=self.cfg.planner, timeout_s=budget_s,
                                                      speed_scale=self.cfg.speed_scale, **after_try))
         if isinstance(c, fsm.PlanApple):
             self._held_radius_m = c.apple.radius_m
