@@ -49,13 +49,18 @@ def _runner(session, ks, **kw) -> Runner:
     return r
 
 
+def _arm_at_home(session, ks) -> tuple[ArmService, FakeBase]:
+    """The real arm service over the recording Kortex fake, standing at the home pose."""
+    base = FakeBase(angles_deg=kortex.rad_to_kortex_deg(np.array(rd.NAMED_POSES["home"])))
+    arm = ArmService(session, ks, kortex.KortexDriver(base, pb, sleep=lambda s: None))
+    arm.start()
+    return arm, base
+
+
 def test_with_only_the_arm_up_setup_and_home_run_then_a_silent_perception_fails_the_machine(sessions):
     server, client = sessions
     ks = KeySpace(f"t{os.getpid()}run{next(_n)}")
-    home = np.array(rd.NAMED_POSES["home"])
-    base = FakeBase(angles_deg=kortex.rad_to_kortex_deg(home))
-    arm = ArmService(server, ks, kortex.KortexDriver(base, pb, sleep=lambda s: None))
-    arm.start()
+    arm, base = _arm_at_home(server, ks)
     states: list[str] = []
     sub = subscribe(client, ks.orchestrator_state, FsmState, lambda m: states.append(m.state))
     runner = _runner(client, ks, required=("arm",))
@@ -74,10 +79,7 @@ def test_with_only_the_arm_up_setup_and_home_run_then_a_silent_perception_fails_
 def test_a_failed_plan_home_is_retried_with_a_doubled_planning_budget(sessions):
     server, client = sessions
     ks = KeySpace(f"t{os.getpid()}run{next(_n)}")
-    home = np.array(rd.NAMED_POSES["home"])
-    base = FakeBase(angles_deg=kortex.rad_to_kortex_deg(home))
-    arm = ArmService(server, ks, kortex.KortexDriver(base, pb, sleep=lambda s: None))
-    arm.start()
+    arm, _base = _arm_at_home(server, ks)
     budgets: list[float] = []
 
     def refuse(req: PlanRequest) -> PlanReply:  # a planner that never finds a way home
