@@ -128,14 +128,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="write candidates, per-scene counts and the greedy order as JSON here")
     args = p.parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "osmesa")
-    from pomona.common import frames
     from pomona.services.orchestrator.service import DEFAULT_VIEW_OFFSETS_RAD
+    from pomona.services.planner.scene import base_pose
     from pomona.sim.generate import START_JOINTS_RAD, generate_scene
 
     seeds = parse_seeds(args.seeds)
     st = generate_scene(seeds[0]).station  # generated scenes share the station
-    T_world_base = frames.make_transform(frames.axis_angle_to_matrix([0.0, 0.0, 1.0], st.base_yaw_rad),
-                                         np.asarray(st.base_m, float))
+    T_world_base = base_pose(st.base_m, st.base_yaw_rad)
     views = {f"default_{k}": np.asarray(v, float) for k, v in enumerate(DEFAULT_VIEW_OFFSETS_RAD)}
     views |= offsets_for_targets(CAMERA_TARGETS, T_world_base, np.asarray(START_JOINTS_RAD))
     print(f"{len(views)} candidate views ({len(CAMERA_TARGETS)} camera targets, "

@@ -27,10 +27,11 @@ def test_camera_target_axis_and_level_image_rows():
 def test_offsets_put_the_camera_at_its_target():
     from pomona.common.robot import Gen3Lite
     from pomona.services.camera.pose import camera_pose_world
+    from pomona.services.planner.scene import base_pose
     from pomona.sim.generate import START_JOINTS_RAD, generate_scene
 
     st = generate_scene(1090).station
-    T_wb = frames.make_transform(frames.axis_angle_to_matrix([0.0, 0.0, 1.0], st.base_yaw_rad), np.asarray(st.base_m))
+    T_wb = base_pose(st.base_m, st.base_yaw_rad)
     q0 = np.asarray(START_JOINTS_RAD)
     target = views.CameraTarget("down", (0.0, -0.05, 1.35), -35.0)
     offsets = views.offsets_for_targets((target, views.CameraTarget("far", (0.0, 3.0, 1.3), 0.0)), T_wb, q0)

@@ -211,17 +211,16 @@ def estimate_apple(points_cam: np.ndarray, t_world_cam: np.ndarray, tool_origin_
 
 
 def _on_fitted_apples(xyz_cam: np.ndarray, grp: np.ndarray, detections: list[AppleDetection],
-                      t_world_cam: np.ndarray, clear_m: float) -> np.ndarray:
+                      t_cam_world: np.ndarray, clear_m: float) -> np.ndarray:
     """Mask of the hard (branch, wire) points within a detected apple's radius + ``clear_m`` of its centre."""
     hard = np.flatnonzero((grp == int(PixelClass.BRANCH)) | (grp == int(PixelClass.METAL_WIRE)))
     out = np.zeros(grp.shape, dtype=bool)
     if clear_m < 0 or hard.size == 0 or not detections:
         return out
-    t_cam_world = frames.invert(t_world_cam)
+    centres_cam = frames.transform_points(t_cam_world, np.stack([d.centre_world_m for d in detections]))
     p = xyz_cam[hard].astype(np.float64)
     near = np.zeros(hard.size, dtype=bool)
-    for det in detections:
-        c = t_cam_world[:3, :3] @ det.centre_world_m + t_cam_world[:3, 3]
+    for c, det in zip(centres_cam, detections, strict=True):
         near |= np.sum((p - c) ** 2, axis=1) <= (det.radius_m + clear_m) ** 2
     out[hard[near]] = True
     return out
@@ -313,7 +312,8 @@ def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig 
     # hard labels on the surface of a fitted apple are that apple (a branch cannot pass through it): the
     # model labels about 2 % of apple pixels as branch, and their points, pushed back along the ray, put
     # hard voxels around and inside the apple that block every approach to it
-    keep = ~_on_fitted_apples(xyz_cam, grp, detections, t_world_cam, cfg.apple_surface_clear_m)
+    t_cam_world = frames.invert(t_world_cam)
+    keep = ~_on_fitted_apples(xyz_cam, grp, detections, t_cam_world, cfg.apple_surface_clear_m)
     t_apples = time.perf_counter() - ta
     timings["apples"] = 1e3 * t_apples
 
@@ -328,7 +328,6 @@ def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig 
     cls_of_group = np.array(list(range(n_base)) + [int(PixelClass.APPLE)] * len(masks.apples), dtype=np.int64)
     v_cls = cls_of_group[vox.group]
     v_inst = inst_of_group[vox.group]
-    t_cam_world = frames.invert(t_world_cam)
     clouds_world: dict[PixelClass, LabeledPointCloud] = {}
     clouds_camera: dict[PixelClass, LabeledPointCloud] = {}
     for cls in PixelClass:  # a class left out of cfg.cloud_classes gets an empty cloud
