@@ -12,7 +12,10 @@ timing) and by the thesis-like baseline (RRT-Connect, no shortcutting, trapezoid
 Every returned segment is executed in the twin, in-process (``pomona.sim.judge.execute`` on a
 ``pomona.sim.world.World`` of the scene: sub-steps of at most 2 mm rad per joint, every contact
 recorded); hard contacts are trunk, branch, pole, wire, ground, platform, box and the arm itself.
-"Reachable" is the twin's own ground truth (``pomona.sim.reachability``, docs/SCENES.md).
+"Reachable" is the twin's own ground truth (``pomona.sim.reachability``, docs/SCENES.md). Success is
+also reported on the apples the twin finds reachable with ``CLEARANCE_M`` (5 mm) of room between the arm
+and every hard obstacle, since a real arm cannot count on passing nearer than its calibration and depth
+errors allow.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from pomona.common.messages import AppleDetection, AppleList, LabeledPointCloud,
 from pomona.common.seeds import parse_seeds
 
 START_KEY = "start"
+CLEARANCE_M = 0.005  # the room asked of the twin's second reachability test (see summarise)
 
 
 # ----------------------------------------------------------------------------- oracle perception
@@ -144,12 +148,17 @@ def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, 
         reach = ({aid: r.reachable for aid, r in ReachabilityChecker(world).check_all().items()}
                  if world is not None else {})
         reach_ms.append((time.perf_counter() - t_r) * 1e3)
+        # the same test with CLEARANCE_M of room: apples that can be picked only by grazing a hard obstacle
+        # are reachable above but not here
+        roomy = ({aid: r.reachable for aid, r in
+                  ReachabilityChecker(world, clearance_m=CLEARANCE_M).check_all().items()} if world is not None else {})
         ids = [a.apple_id for a in sc.apples][: max_apples or None]
         for name, cfg in _configs().items():
             planner = Planner(pscene, cfg)
             prepare_ms.setdefault(name, []).append(planner.prepare())
             for aid in ids:
-                rec = {"seed": seed, "apple_id": aid, "reachable": bool(reach.get(aid, True))}
+                rec = {"seed": seed, "apple_id": aid, "reachable": bool(reach.get(aid, True)),
+                       "reachable_with_clearance": bool(roomy.get(aid, True))}
                 req = PlanRequest(f"{seed}-{aid}", q_start, "apple", apple_id=aid, timeout_s=timeout_s)
                 n0, c0 = planner.n_checks, planner.check_time_s
                 t1 = time.perf_counter()
@@ -217,6 +226,11 @@ def summarise(recs: list[dict]) -> dict:
         "apple_plan_ms": {"median": float(np.median([r["apple_plan_ms"] for r in recs]))},
         "success_rate_reachable": (sum(r["ok"] for r in reach) / len(reach)) if reach else None,
         "success_rate_all": len(ok) / len(recs) if recs else None,
+        # on the apples the twin finds reachable with CLEARANCE_M of room (runs before it lack the field)
+        "success_rate_reachable_with_clearance": (sum(r["ok"] for r in roomy) / len(roomy))
+        if (roomy := [r for r in recs if r.get("reachable_with_clearance")]) else None,
+        "reachable_with_clearance": len(roomy),
+        "clearance_m": CLEARANCE_M,
         "reachable": len(reach),
         "checks_per_s": checks / cs if (cs := sum(r["check_s"] for r in recs)) > 0 else None,
         "checks_share_of_plan_time": (sum(r["check_s"] for r in recs) / (t.sum() / 1e3)) if t.sum() > 0 else None,

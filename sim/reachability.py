@@ -11,6 +11,11 @@ centre, and that direction tilted by +-20 degrees in elevation and azimuth):
    configurations interpolated (in joint space) between them touches no hard obstacle in the
    twin (branch, trunk, pole, wire, ground, platform, box, or itself). Leaves, petioles and
    other apples are soft and do not count; the target apple itself is ignored.
+
+With ``clearance_m > 0`` the same test asks for that much room: a hard obstacle nearer than
+``clearance_m`` to the arm (MuJoCo's contact margin on the robot's geoms) counts as touching. The
+reachable apples of the ground truth are those of clearance 0; the clearance is for measuring how
+much of a planner's refusals lie in apples that can be picked only by grazing a branch.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ class Reach:
     reason: str  # "" | no_ik | collision
     q_grasp_rad: np.ndarray | None = None
     approach_world: np.ndarray | None = None
+    q_pregrasp_rad: np.ndarray | None = None
 
 
 def approach_directions(tool_start_world: np.ndarray, apple_world: np.ndarray,
@@ -63,7 +69,10 @@ def approach_directions(tool_start_world: np.ndarray, apple_world: np.ndarray,
 
 
 class ReachabilityChecker:
-    def __init__(self, world: World, solver: IkSolver | None = None) -> None:
+    def __init__(self, world: World, solver: IkSolver | None = None, clearance_m: float = 0.0) -> None:
+        if not (math.isfinite(clearance_m) and 0.0 <= clearance_m <= 0.05):
+            raise ValueError(f"clearance_m must be in [0, 0.05] m, got {clearance_m!r}")
+        self.clearance_m = float(clearance_m)
         self.world = world
         self.solver = solver or IkSolver(Gen3Lite())
         self.T_world_base = world.world_from_base()
@@ -90,12 +99,14 @@ class ReachabilityChecker:
         return self.solver.solve(prob, seeds, rng=0)
 
     def _collision_free(self, q: np.ndarray, apple_id: int) -> bool:
+        """No hard obstacle touches the arm at ``q``, or comes nearer than ``clearance_m``
+        (the robot's contact margins are set to it for the duration of ``check``)."""
         w = self.world
         w.set_arm(q)
         for c in w.contacts():
             if w.built.geoms.apple_id[c.other_geom] == apple_id:
                 continue
-            if self.hard[c.other_geom]:
+            if self.hard[c.other_geom]:  # (reported contacts are within the margin)
                 return False
         return True
 
@@ -103,6 +114,9 @@ class ReachabilityChecker:
         w = self.world
         c = w.apple_centre(apple_id)
         saved_q, saved_width = w.q_rad, w.gripper_width_m
+        robot = w.built.geoms.is_robot
+        saved_margin = w.model.geom_margin[robot].copy()
+        w.model.geom_margin[robot] = self.clearance_m
         w.set_gripper_width(rd.GRIPPER_OPEN_WIDTH_M)
         reason = "no_ik"
         try:
@@ -119,9 +133,10 @@ class ReachabilityChecker:
                     reason = "collision"
                     samples = [pre.q + (g.q - pre.q) * t for t in np.linspace(0.0, 1.0, N_APPROACH_SAMPLES + 2)]
                     if all(self._collision_free(q, apple_id) for q in samples):
-                        return Reach(apple_id, True, "", g.q, d)
+                        return Reach(apple_id, True, "", g.q, d, pre.q)
             return Reach(apple_id, False, reason)
         finally:
+            w.model.geom_margin[robot] = saved_margin
             w.set_gripper_width(saved_width)
             w.set_arm(saved_q)
 

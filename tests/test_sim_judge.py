@@ -161,6 +161,47 @@ def test_reachability_hand_written(simple):
     assert np.linalg.norm(w.world_from_tool()[:3, 3] - np.array(simple.apples[0].centre_m)) < 1e-3
 
 
+def _hard_distance_m(w: World, q: np.ndarray, apple_id: int) -> float:
+    """Smallest distance between the arm at ``q`` and any hard geom (the target apple left out), by
+    MuJoCo's geom-to-geom distance: no contact margins involved."""
+    import mujoco
+
+    w.set_arm(q)
+    m, g = w.model, w.built.geoms
+    excluded = {int(x) for x in m.exclude_signature}  # body pairs MuJoCo never collides (base on platform)
+    robot = np.flatnonzero(g.is_robot)
+    hard = [int(h) for h in np.flatnonzero(g.hard & ~g.is_robot) if g.apple_id[h] != apple_id]
+    best = np.inf
+    for r in robot:
+        for h in hard:
+            a, b = sorted((int(m.geom_bodyid[r]), int(m.geom_bodyid[h])))
+            if (a << 16) + b not in excluded:
+                best = min(best, mujoco.mj_geomDistance(m, w.data, int(r), h, 0.05, None))
+    return float(best)
+
+
+def test_reachability_with_clearance_keeps_that_room():
+    w = World(generate_scene(1001))  # 6 reachable apples, 4 of them with 5 mm of room (docs/BENCHMARKS.md)
+    margins = w.model.geom_margin.copy()
+    plain = ReachabilityChecker(w).check_all()
+    roomy = ReachabilityChecker(w, clearance_m=0.005).check_all()
+    np.testing.assert_array_equal(w.model.geom_margin, margins)  # the margins are put back
+    assert {a for a, r in roomy.items() if r.reachable} < {a for a, r in plain.items() if r.reachable}
+    for aid, r in roomy.items():
+        if not r.reachable:
+            continue
+        samples = [r.q_pregrasp_rad + (r.q_grasp_rad - r.q_pregrasp_rad) * t for t in np.linspace(0, 1, 6)]
+        w.set_gripper_width(rd.GRIPPER_OPEN_WIDTH_M)
+        assert min(_hard_distance_m(w, q, aid) for q in samples) >= 0.005 - 1e-4
+
+
+def test_reachability_clearance_is_checked():
+    w = World(generate_scene(1001))
+    for bad in (-0.001, 0.2, float("nan")):
+        with pytest.raises(ValueError, match="clearance_m"):
+            ReachabilityChecker(w, clearance_m=bad)
+
+
 @pytest.mark.slow
 def test_generated_scenes_have_reachable_and_unreachable():
     counts = []

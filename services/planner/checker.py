@@ -36,6 +36,9 @@ class CheckerConfig:
     self_pad_m: float = 0.008  # security margin on self-collision pairs
     validator_margin_m: float = 0.002  # clearance the sampled edge must keep between samples
     attached_radius_m: float = 0.0  # > 0: an apple of this radius is held at tool_frame
+    # hard voxels of this size (m) instead of the scene's resolution_m (None): finer voxels reach less
+    # far beyond the points they stand for (the dense re-check of approach and retreat lines)
+    voxel_m: float | None = None
 
     @property
     def step_m(self) -> float:
@@ -49,6 +52,8 @@ class CheckerConfig:
     def __post_init__(self) -> None:
         if not self.coarse_pad_m >= self.pad_m > self.validator_margin_m >= 0:
             raise ValueError("need coarse_pad_m >= pad_m > validator_margin_m >= 0")
+        if self.voxel_m is not None and not 0.001 <= self.voxel_m <= 0.1:
+            raise ValueError(f"voxel_m must be None or in [0.001, 0.1] m, got {self.voxel_m}")
 
 
 @lru_cache(maxsize=1)
@@ -76,14 +81,14 @@ class CollisionChecker:
             attached_id = gm.addGeometryObject(pin.GeometryObject(
                 "attached_apple", tool.parentJoint, tool.placement, coal.Sphere(self.config.attached_radius_m)))
         env_ids: list[tuple[int, bool]] = []  # (geometry id, is_platform)
-        res = scene.config.resolution_m
+        res = self.config.voxel_m or scene.config.resolution_m
         clear = scene.config.held_clear_margin_m if self.config.attached_radius_m > 0 else None
         # the octrees are shared between the checkers of one scene (a held-apple checker reuses the
         # apples' octree of its target's checker): the scene's cache, keyed by what was left out
         trees = scene.cache.setdefault("checker_octrees", {})
-        hard_key = ("hard", target_apple_id, clear)
+        hard_key = ("hard", target_apple_id, clear, res)
         if hard_key not in trees:
-            voxels = scene.hard_voxels_excluding(target_apple_id, clear)
+            voxels = scene.hard_voxels_excluding(target_apple_id, clear, res)
             trees[hard_key] = (int(voxels.shape[0]), coal.makeOctree(np.ascontiguousarray(voxels, dtype=np.float64), res)
                                if voxels.shape[0] else None)
         self.n_voxels, octree = trees[hard_key]
@@ -141,6 +146,9 @@ class CollisionChecker:
         if config.attached_radius_m != self.config.attached_radius_m:
             raise ValueError(f"with_config: attached_radius_m must stay {self.config.attached_radius_m} "
                              f"(got {config.attached_radius_m}); build a new checker for another held apple")
+        if config.voxel_m != self.config.voxel_m:
+            raise ValueError(f"with_config: voxel_m must stay {self.config.voxel_m} (got {config.voxel_m}); "
+                             "build a new checker for other voxels")
         other = object.__new__(CollisionChecker)
         other.__dict__.update(self.__dict__)
         other.config = config

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import time
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,6 +47,9 @@ LOWER_J1, UPPER_J1 = float(rd.lower_limits_rad()[0]), float(rd.upper_limits_rad(
 class PlannerConfig:
     backoff_m: float = 0.10  # pre-grasp distance from the grasp along -approach
     approach_cone_deg: float = 30.0  # if the given approach axis fails, try axes tilted up to this
+    # the tight pass's last-resort axes: the two extra axes (start tool -> apple, shoulder -> apple) tilted
+    # by this much up, down and sideways, then the shoulder's axis levelled (the twin's reachability tries those)
+    extra_tilt_deg: float = 20.0
     # apples this close to the target (surface gap) are soft while that apple is harvested (to pre-grasp,
     # approach, retreat, and to the box holding it): the open fingers (an 18.5 cm envelope) and the wrist
     # cannot reach into a cluster without brushing them; every other apple stays a hard sphere. The twin
@@ -76,6 +80,13 @@ class PlannerConfig:
     escape_pad_m: float = 0.003
     # padding of the second, denser check of an approach or retreat line that the padded check refused
     line_pad_m: float = 0.003
+    # the tight pass (see Planner._apple_paths), run only for an apple the usual search cannot plan: the
+    # dense line check on hard voxels of this size (None: the scene's 1 cm), which reach less far beyond
+    # their points; approach lines tracked in halved steps this many times where a joint turns fast; and
+    # the last-resort approach axes (extra_tilt_deg)
+    tight_pass: bool = True
+    line_voxel_m: float | None = 0.005
+    line_max_halvings: int = 3
     escape_steps_m: tuple[float, ...] = (0.02, 0.04, 0.07, 0.10)
 
 
@@ -126,7 +137,7 @@ class Planner:
         self.scene = scene
         self.config = config or PlannerConfig()
         self.ik = IkSolver()
-        self._checkers: dict[tuple[int | None, float, bool, float | None], CollisionChecker] = {}
+        self._checkers: dict[tuple[int | None, float, bool, float | None, float | None], CollisionChecker] = {}
         self._validators: dict[tuple[int | None, float, tuple[int, ...]], TrajectoryValidator] = {}
         self._relaxed: dict[tuple[int | None, float], CollisionChecker] = {}
 
@@ -138,13 +149,14 @@ class Planner:
             and np.linalg.norm(b.centre_base_m - a.centre_base_m) - a.radius_m - b.radius_m < self.config.cluster_gap_m))
 
     def checker(self, target: int | None, held_r: float = 0.0, cluster_soft: bool = False,
-                pad_m: float | None = None) -> CollisionChecker:
+                pad_m: float | None = None, voxel_m: float | None = None) -> CollisionChecker:
         """The checker leaving out ``target`` (and, with ``cluster_soft``, the apples touching it); with
-        ``pad_m``, that padding (and a validator margin of a third of it) instead of the configured one."""
-        key = (target, held_r, cluster_soft, pad_m)
+        ``pad_m``, that padding (and a validator margin of a third of it) instead of the configured one;
+        with ``voxel_m``, hard voxels of that size instead of the scene's."""
+        key = (target, held_r, cluster_soft, pad_m, voxel_m)
         if key not in self._checkers:
-            cfg = self._checker_config(held_r, pad_m)
-            if pad_m is not None:  # same obstacles as the configured padding's checker: share them
+            cfg = self._checker_config(held_r, pad_m, voxel_m)
+            if pad_m is not None and voxel_m is None:  # same obstacles as the configured padding's: share them
                 self._checkers[key] = self.checker(target, held_r, cluster_soft).with_config(cfg)
             else:
                 soft = self.cluster_mates(target) if (cluster_soft and target is not None) else ()
@@ -183,12 +195,14 @@ class Planner:
     def check_time_s(self) -> float:
         return sum(c.check_time_s for c in (*self._checkers.values(), *self._relaxed.values()))
 
-    def _checker_config(self, held_r: float, pad_m: float | None) -> CheckerConfig:
+    def _checker_config(self, held_r: float, pad_m: float | None, voxel_m: float | None = None) -> CheckerConfig:
         """The configured checker settings with a held apple of ``held_r``; with ``pad_m``, that padding
-        (and a validator margin of at most a third of it)."""
-        over: dict[str, float] = {"attached_radius_m": held_r}
+        (and a validator margin of at most a third of it); with ``voxel_m``, that voxel size."""
+        over: dict[str, float | None] = {"attached_radius_m": held_r}
         if pad_m is not None:
             over.update(pad_m=pad_m, validator_margin_m=min(self.config.checker.validator_margin_m, pad_m / 3))
+        if voxel_m is not None:
+            over["voxel_m"] = voxel_m
         return CheckerConfig(**{**self.config.checker.__dict__, **over})
 
     def relaxed_checker(self, target: int | None, held_r: float) -> CollisionChecker:
@@ -468,16 +482,14 @@ class Planner:
 
     def _apple_paths(self, problem: PlanProblem, chk: CollisionChecker, q0: np.ndarray, seeds: list[np.ndarray],
                      info: dict[str, float], deadline: float) -> list[tuple[str, CollisionChecker, np.ndarray]]:
+        """To the pre-grasp, the approach line and the retreat. The search runs first as it always has;
+        only if it finds nothing (every candidate collides, or no IK) does it run again with the tight
+        settings (``tight_pass``): approach lines tracked in finer steps near the edge of the workspace,
+        their dense re-check on ``line_voxel_m`` voxels, and the last-resort approach axes. So an apple
+        that could be reached with the usual room keeps that plan, and only apples that could not get
+        the tighter one."""
         cfg, req = problem.config, problem.request
         apple = self.scene.apples[req.apple_id]
-        line_chk = chk  # the apples near the target are soft for this whole harvest (see cluster_gap_m)
-        held_chk = self.checker(apple.apple_id, round(apple.radius_m, 4), cluster_soft=True)
-        # the short approach and retreat lines, where the padded check says no: again with the padding cut
-        # to line_pad_m (denser samples; the validator still checks them unpadded against the raw points)
-        line_fine = self.checker(apple.apple_id, 0.0, cluster_soft=True, pad_m=cfg.line_pad_m)
-        held_fine = self.checker(apple.apple_id, round(apple.radius_m, 4), cluster_soft=True, pad_m=cfg.line_pad_m)
-        n_ik = n_coll = 0
-        last: PlanFailure | None = None
         if out_of_reach(IkTarget(apple.centre_base_m, apple.approach_base)):
             raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id} is out of reach", problem)
         pts = self.scene.hard_points_base_m
@@ -485,7 +497,38 @@ class Planner:
         if inside >= cfg.embedded_min_points:  # hard points in the apple's core: it is stuck in a branch or pole
             raise PlanFailure(PlanError.GOAL_IN_COLLISION,
                               f"apple {apple.apple_id} overlaps a hard obstacle ({inside} hard points inside it)", problem)
-        rng = np.random.default_rng(zlib.crc32(req.request_id.encode()) + 1)
+        try:
+            return self._apple_search(problem, chk, q0, seeds, info, deadline, tight=False)
+        except PlanFailure as exc:
+            if not cfg.tight_pass or exc.error not in (PlanError.GOAL_IN_COLLISION, PlanError.NO_IK):
+                raise
+        info["tight_pass"] = 1.0
+        return self._apple_search(problem, chk, q0, seeds, info, deadline, tight=True)
+
+    def _apple_search(self, problem: PlanProblem, chk: CollisionChecker, q0: np.ndarray, seeds: list[np.ndarray],
+                      info: dict[str, float], deadline: float, tight: bool
+                      ) -> list[tuple[str, CollisionChecker, np.ndarray]]:
+        """One search over approach axes and pre-grasps (see ``_apple_paths``); ``tight`` for the second."""
+        cfg, req = problem.config, problem.request
+        apple = self.scene.apples[req.apple_id]
+        line_chk = chk  # the apples near the target are soft for this whole harvest (see cluster_gap_m)
+        held_chk = self.checker(apple.apple_id, round(apple.radius_m, 4), cluster_soft=True)
+        # the short approach and retreat lines, where the padded check says no: again with the padding cut
+        # to line_pad_m (denser samples), and in the tight pass on voxels of line_voxel_m (the validator
+        # still checks them unpadded against the raw points); built only when first needed (a new octree
+        # for the tight pass: 10-30 ms)
+        voxel_m = cfg.line_voxel_m if tight else None
+
+        def line_fine() -> CollisionChecker:
+            return self.checker(apple.apple_id, 0.0, cluster_soft=True, pad_m=cfg.line_pad_m, voxel_m=voxel_m)
+
+        def held_fine() -> CollisionChecker:
+            return self.checker(apple.apple_id, round(apple.radius_m, 4), cluster_soft=True, pad_m=cfg.line_pad_m,
+                                voxel_m=voxel_m)
+
+        n_ik = n_coll = 0
+        last: PlanFailure | None = None
+        rng = np.random.default_rng(zlib.crc32(req.request_id.encode()) + (2 if tight else 1))
         found: list[np.ndarray] = []
         axes = approach_axes(apple.approach_base, cfg.approach_cone_deg)
         # two more candidates after the given axis: from the start pose's tool towards the apple, and
@@ -496,7 +539,9 @@ class Planner:
         # leaves as a cost: within each ring of tilts, the approach line through fewer leaf voxels first
         ring1 = sorted(axes[1:9], key=lambda a: line_leaf_voxels(self.scene, apple.centre_base_m, a, cfg.backoff_m))
         ring2 = sorted(axes[9:], key=lambda a: line_leaf_voxels(self.scene, apple.centre_base_m, a, cfg.backoff_m))
-        for k, axis in enumerate([axes[0], *extra, *ring1, *ring2]):
+        ring3 = sorted(self._last_resort_axes(apple.centre_base_m, extra, [*axes, *extra]) if tight else [],
+                       key=lambda a: line_leaf_voxels(self.scene, apple.centre_base_m, a, cfg.backoff_m))
+        for k, axis in enumerate([axes[0], *extra, *ring1, *ring2, *ring3]):
             if k == 9 + len(extra) and n_ik == 0:
                 break  # nothing within the first ring of tilts: give up early
             if k > 0:  # tilted axes: start from what converged before, plus a few fresh seeds
@@ -530,7 +575,7 @@ class Planner:
                 if chk.in_collision(q_pre):
                     n_coll += 1
                     continue
-                line = straight_line(self.ik, q_pre, pre, grasp)
+                line = straight_line(self.ik, q_pre, pre, grasp, max_halvings=cfg.line_max_halvings if tight else 0)
                 if line is None:
                     continue
                 a_chk = _first_free(line[::-1], line_chk, line_fine)  # apple end first: most hits are there
@@ -539,6 +584,10 @@ class Planner:
                     info["approach_collides"] = info.get("approach_collides", 0) + 1
                     continue
                 r_chk = _first_free(line[::-1], held_chk, held_fine)
+                # a retreat that only the tight pass's fine check passed must still end where the move to the
+                # box, which starts with held_chk, can start (seed 1004, apple 19: its end touched 1 cm voxels)
+                if tight and r_chk is not None and r_chk is not held_chk and held_chk.in_collision(q_pre):
+                    r_chk = None
                 if r_chk is None:
                     n_coll += 1
                     info["retreat_collides"] = info.get("retreat_collides", 0) + 1
@@ -563,7 +612,7 @@ class Planner:
                 info["approach_tilt_deg"] = float(np.degrees(np.arccos(np.clip(
                     axis @ apple.approach_base / np.linalg.norm(apple.approach_base), -1, 1))))
                 info["leaf_cost_approach"] = float(leaf_cost(self.scene, line))
-                info["fine_line_checks"] = float((a_chk is line_fine) + (r_chk is held_fine))
+                info["fine_line_checks"] = float((a_chk is not line_chk) + (r_chk is not held_chk))
                 return [("to_pregrasp", chk, path), ("approach", a_chk, line),
                         ("retreat", r_chk, line[::-1].copy())]
         if last is not None:
@@ -578,9 +627,36 @@ class Planner:
         raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id}: no IK along the approach line", problem)
 
 
-def _first_free(path: np.ndarray, *checkers: CollisionChecker) -> CollisionChecker | None:
-    """The first checker that finds ``path`` free (None if none does)."""
-    return next((c for c in checkers if c.path_free(path)), None)
+    def _last_resort_axes(self, centre_base_m: np.ndarray, extra: list[np.ndarray],
+                          tried: list[np.ndarray]) -> list[np.ndarray]:
+        """Approach axes tried only after every axis of the cone has failed: each of the two extra
+        directions (start tool -> apple, shoulder -> apple) tilted by ``extra_tilt_deg`` up, down and to
+        either side, and the shoulder's direction levelled; axes within 5 deg of one in ``tried`` (or
+        of one kept before) are left out."""
+        out: list[np.ndarray] = []
+        if self.config.extra_tilt_deg > 0:
+            for e in extra:
+                out += approach_axes(e, self.config.extra_tilt_deg, steps=1)[1:5]
+        radial = centre_base_m - SHOULDER_CENTRE_BASE_M
+        radial[2] = 0.0
+        if np.linalg.norm(radial) > 1e-6:
+            out.append(radial / np.linalg.norm(radial))
+        kept: list[np.ndarray] = []
+        for a in out:
+            if all(float(a @ b) < np.cos(np.radians(5.0)) for b in (*tried, *kept)):
+                kept.append(a)
+        return kept
+
+
+def _first_free(path: np.ndarray, *checkers: CollisionChecker | Callable[[], CollisionChecker]
+                ) -> CollisionChecker | None:
+    """The first checker that finds ``path`` free (None if none does); a callable stands for a checker
+    that is made (by calling it) only when the ones before it said no."""
+    for c in checkers:
+        chk = c if isinstance(c, CollisionChecker) else c()
+        if chk.path_free(path):
+            return chk
+    return None
 
 
 def box_opening(config: SceneConfig) -> tuple[tuple[float, float, float], float, float, float] | None:

@@ -133,9 +133,20 @@ class PlanningScene:
             self.cache["n_soft_voxels"] = int(self.soft_grid.sum())
         return int(self.cache["n_soft_voxels"])
 
-    def hard_voxels_excluding(self, apple_id: int | None, margin_m: float | None = None) -> np.ndarray:
-        """Hard voxels, minus those within ``margin_m`` (default ``target_clear_margin_m``) of the apple."""
-        return self._excluding(self.hard_voxels_base_m, apple_id, margin_m)
+    def hard_voxels_excluding(self, apple_id: int | None, margin_m: float | None = None,
+                              resolution_m: float | None = None) -> np.ndarray:
+        """Hard voxels, minus those within ``margin_m`` (default ``target_clear_margin_m``) of the apple;
+        with ``resolution_m``, voxels of that size made from the same points (cached per size)."""
+        return self._excluding(self.hard_voxels_at(resolution_m), apple_id, margin_m)
+
+    def hard_voxels_at(self, resolution_m: float | None = None) -> np.ndarray:
+        """The hard points voxelised at ``resolution_m`` (None or the scene's own: ``hard_voxels_base_m``)."""
+        if resolution_m is None or resolution_m == self.config.resolution_m:
+            return self.hard_voxels_base_m
+        cache = self.cache.setdefault("hard_voxels_at", {})
+        if resolution_m not in cache:
+            cache[resolution_m] = voxelize(self.hard_points_base_m, resolution_m)
+        return cache[resolution_m]
 
     def hard_points_excluding(self, apple_id: int | None, margin_m: float | None = None) -> np.ndarray:
         return self._excluding(self.hard_points_base_m, apple_id, margin_m)

@@ -1,0 +1,157 @@
+"""Approach lines near the edge of the workspace, and the last-resort approach axes."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from pomona.services.planner.cartesian import straight_line
+from pomona.services.planner.core import Planner, PlannerConfig
+from pomona.services.planner.goals import IkSolver, IkTarget, approach_axes, pregrasp_target, solve_many
+from pomona.services.planner.scene import SHOULDER_CENTRE_BASE_M, SceneConfig, build_scene
+from pomona.sim.generate import START_JOINTS_RAD
+
+# seed 1008, apple 2 (the planner benchmark): radially out from the shoulder, 0.748 m from it, so the
+# line's last centimetre turns joint_4 by 0.22 rad (the arm is nearly stretched)
+AXIS = np.array([0.5131047, 0.25238277, 0.82038193])
+GRASP = SHOULDER_CENTRE_BASE_M + 0.7483869932459726 * AXIS
+
+
+@pytest.fixture(scope="module")
+def line_case():
+    ik = IkSolver()
+    grasp = IkTarget(GRASP, AXIS)
+    pre = pregrasp_target(grasp, 0.10)
+    seeds = [np.array(START_JOINTS_RAD), *[np.random.default_rng(k).uniform(-2, 2, 6) for k in range(8)]]
+    sols = solve_many(ik, pre, seeds)
+    assert sols, "no IK at the pre-grasp"
+    return ik, pre, grasp, sols
+
+
+def test_a_line_to_the_edge_of_the_workspace_is_tracked_in_finer_steps(line_case):
+    ik, pre, grasp, sols = line_case
+    coarse = [straight_line(ik, q, pre, grasp, max_halvings=0) for q in sols]
+    fine = [straight_line(ik, q, pre, grasp) for q in sols]
+    assert any(c is None and f is not None for c, f in zip(coarse, fine, strict=True))
+    for line in (f for f in fine if f is not None):
+        assert np.max(np.abs(np.diff(line, axis=0))) <= 0.15 + 1e-12
+        tool = np.array([ik.solver.robot.fk(q)[:3, 3] for q in line])
+        z = np.array([ik.solver.robot.fk(q)[:3, 2] for q in line])
+        # every waypoint on the segment pre -> grasp (IK tolerance), approach axis kept, in order
+        seg = grasp.position_base_m - pre.position_base_m
+        t = (tool - pre.position_base_m) @ seg / (seg @ seg)
+        off = tool - pre.position_base_m - t[:, None] * seg
+        assert np.max(np.linalg.norm(off, axis=1)) < 2e-3
+        assert np.all(np.diff(t) > 0) and abs(t[-1] - 1.0) < 0.02
+        assert np.min(z @ AXIS) > np.cos(np.radians(1.0))
+        assert len(line) > 11  # finer steps where the joints turn fast
+
+
+def test_lines_that_needed_no_halving_are_unchanged(line_case):
+    ik, _, _, sols = line_case
+    # a short line well inside the workspace: the same waypoints with and without halving
+    mid = IkTarget(SHOULDER_CENTRE_BASE_M + 0.5 * AXIS, AXIS)
+    start = pregrasp_target(mid, 0.10)
+    q = solve_many(ik, start, [np.array(START_JOINTS_RAD), *sols])[0]
+    a, b = straight_line(ik, q, start, mid, max_halvings=0), straight_line(ik, q, start, mid)
+    assert a is not None and b is not None
+    np.testing.assert_array_equal(a, b)
+
+
+def test_last_resort_axes_are_new_unit_tilts_of_the_extra_axes():
+    scene = build_scene(SceneConfig(), [], None)
+    planner = Planner(scene, PlannerConfig(extra_tilt_deg=20.0))
+    given = np.array([0.0, -1.0, 0.0])  # (far from the levelled shoulder axis, so that one is new)
+    tried = approach_axes(given, 30.0)
+    extra = [AXIS / np.linalg.norm(AXIS), np.array([0.0, 1.0, 0.0])]
+    out = planner._last_resort_axes(GRASP, extra, [*tried, *extra])
+    assert out
+    for k, a in enumerate(out):
+        assert abs(np.linalg.norm(a) - 1.0) < 1e-9
+        assert all(a @ b < np.cos(np.radians(5.0)) + 1e-12 for b in [*tried, *extra, *out[:k]])
+        tilt = min(np.degrees(np.arccos(np.clip(a @ e, -1, 1))) for e in extra)
+        levelled = abs(a[2]) < 1e-9
+        assert abs(tilt - 20.0) < 1e-6 or levelled
+    radial = GRASP - SHOULDER_CENTRE_BASE_M
+    radial[2] = 0.0
+    assert any(np.allclose(a, radial / np.linalg.norm(radial)) for a in out)
+    none = Planner(scene, PlannerConfig(extra_tilt_deg=0.0))._last_resort_axes(GRASP, extra, [*tried, *extra])
+    assert len(none) == 1  # only the levelled shoulder axis
+
+
+def test_finer_line_voxels_cover_only_what_the_scene_voxels_cover():
+    from planner_scenes import oracle_scene
+
+    _, _, _, ps = oracle_scene(1007)
+    fine = ps.hard_voxels_at(0.005)
+    assert fine is ps.hard_voxels_at(0.005)  # cached
+    assert ps.hard_voxels_at(None) is ps.hard_voxels_base_m and ps.hard_voxels_at(0.01) is ps.hard_voxels_base_m
+    coarse = {tuple(k) for k in np.floor(ps.hard_voxels_base_m / 0.01).astype(int)}
+    # every 5 mm voxel lies inside an occupied 1 cm voxel (both grids anchored at the origin): a line free
+    # at the scene's voxels stays free at the finer ones
+    assert all(tuple(k) in coarse for k in np.floor(fine / 0.01).astype(int))
+    assert len(fine) > len(ps.hard_voxels_base_m)
+    pl = Planner(ps, PlannerConfig())
+    chk = pl.checker(10, 0.0, cluster_soft=True, pad_m=0.003, voxel_m=0.005)
+    assert chk.config.voxel_m == 0.005 and chk.config.pad_m == 0.003
+    assert chk.n_voxels == len(ps.hard_voxels_excluding(10, None, 0.005))
+    with pytest.raises(ValueError, match="voxel_m"):
+        chk.with_config(dataclasses.replace(chk.config, voxel_m=None))
+
+
+def test_checker_voxel_size_is_checked():
+    from pomona.services.planner.checker import CheckerConfig
+
+    for bad in (0.0, 0.5):
+        with pytest.raises(ValueError, match="voxel_m"):
+            CheckerConfig(voxel_m=bad)
+
+
+@pytest.fixture(scope="module")
+def scene_1008():
+    from planner_scenes import oracle_scene
+
+    return oracle_scene(1008)
+
+
+def _plan(ps, aid: int, tight: bool):
+    from pomona.common.messages import PlanRequest
+    from pomona.services.planner.core import PlanFailure, build_problem
+
+    planner = Planner(ps, PlannerConfig(tight_pass=tight))
+    req = PlanRequest(f"1008-{aid}", np.array(START_JOINTS_RAD), "apple", apple_id=aid, timeout_s=5.0)
+    try:
+        return planner.solve(build_problem(req, ps, planner.config))
+    except PlanFailure as exc:
+        return exc
+
+
+def test_the_tight_pass_plans_an_apple_the_usual_search_refuses(scene_1008):
+    from pomona.services.planner.core import PlanFailure
+    from pomona.sim import judge
+    from pomona.sim.world import World
+
+    sc, _, _, ps = scene_1008
+    usual, tight = _plan(ps, 2, tight=False), _plan(ps, 2, tight=True)
+    assert isinstance(usual, PlanFailure) and usual.error.value == "goal_in_collision"
+    assert not isinstance(tight, PlanFailure), tight
+    assert tight.info["tight_pass"] == 1.0
+    w = World(sc)  # the twin's judge: no hard contact on any segment
+    for seg in tight.segments:
+        w.set_arm(seg.positions_rad[0])
+        assert not judge.execute(w, seg).hard_contacts
+
+
+def test_an_apple_the_usual_search_plans_keeps_its_plan(scene_1008):
+    _, _, _, ps = scene_1008
+    for aid in (0, 1, 4, 7):  # reachable apples of seed 1008 that the usual search plans
+        a = _plan(ps, aid, tight=False)
+        if isinstance(a, Exception) or a.info.get("ompl"):  # (OMPL draws from one stream per process)
+            continue
+        b = _plan(ps, aid, tight=True)
+        assert "tight_pass" not in b.info
+        for sa, sb in zip(a.segments, b.segments, strict=True):
+            np.testing.assert_array_equal(sa.positions_rad, sb.positions_rad)
+        return
+    pytest.fail("no apple of seed 1008 was planned by the usual search")
