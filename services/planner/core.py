@@ -486,8 +486,8 @@ class Planner:
         only if it finds nothing (every candidate collides, or no IK) does it run again with the tight
         settings (``tight_pass``): approach lines tracked in finer steps near the edge of the workspace,
         their dense re-check on ``line_voxel_m`` voxels, and the last-resort approach axes. So an apple
-        that could be reached with the usual room keeps that plan, and only apples that could not get
-        the tighter one."""
+        that can be planned with the usual room keeps that plan; only an apple that cannot gets a
+        tighter one. The tight pass has only what is left of the request's timeout."""
         cfg, req = problem.config, problem.request
         apple = self.scene.apples[req.apple_id]
         if out_of_reach(IkTarget(apple.centre_base_m, apple.approach_base)):
