@@ -58,6 +58,7 @@ from pomona.common.messages import (
 )
 from pomona.common.transport import LivenessWatcher, RemoteError, TransportError, open_session, query
 from pomona.services.perception import apples as ap
+from pomona.services.perception.backends import BACKENDS
 from pomona.services.perception.masks import Segmentation, as_segmentation
 from pomona.services.perception.oracle import segmentation_from_render
 from pomona.services.perception.pipeline import PerceptionConfig, SceneUpdate, run_scene_update
@@ -302,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", help="model weights; default: the shipped models/pomona_segnet.pt")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=1, help="CPU threads for inference (default 1)")
-    p.add_argument("--backend", choices=("auto", "torch", "onnx"), default="auto", help="inference backend (auto: onnx on CPU when onnxruntime is installed)")
+    p.add_argument("--backend", choices=BACKENDS, default="auto", help="inference backend (auto: onnx on CPU when onnxruntime is installed)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per frame (the median is kept)")
     p.add_argument("--robot-id", help="use a twin already running under this robot id instead of starting one")
     p.add_argument("--no-plausibility", action="store_true",

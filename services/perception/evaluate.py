@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 from pomona.common.messages import PixelClass
+from pomona.services.perception.backends import BACKENDS
 from pomona.services.perception.datasets import open_dataset, resize_sample
 from pomona.services.perception.infer import Segmenter
 from pomona.services.perception.metrics import AP_CLASSES, SegmentationEvaluator
@@ -132,7 +133,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--weights", default=None, help="checkpoint (default: the shipped models/pomona_segnet.pt)")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--backend", choices=("torch", "onnx"), default="torch")
+    p.add_argument("--backend", choices=BACKENDS, default="torch",
+                   help="inference backend (default torch: the reference the shipped metrics were made with)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core machine)")
     p.add_argument("--max-width", type=int, default=640)
     p.add_argument("--limit", type=int, default=None)

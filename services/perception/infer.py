@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 import torch
 from pomona.common.messages import PixelClass
+from pomona.services.perception.backends import BACKENDS
 from pomona.services.perception.model import (
     OFFSET_SCALE_PX,
     STRIDE_MULTIPLE,
@@ -308,7 +309,6 @@ def postprocess(
     )
 
 
-BACKENDS = ("auto", "torch", "onnx")
 ONNX_SOURCE_KEY = "pomona_source_sha256"
 
 
@@ -499,7 +499,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m pomona.services.perception.infer", description=main.__doc__)
     p.add_argument("--weights", default=None)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--backend", default="torch", choices=("torch", "onnx", "both"))
+    p.add_argument("--backend", default="torch", choices=(*BACKENDS, "both"))
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core machine)")
     p.add_argument("--bench", type=int, default=30, help="timed runs")
     p.add_argument("--image", default=None, help="an RGB image (default: a twin frame if available, else noise)")

@@ -64,6 +64,7 @@ from pomona.common.transport import (
     serve,
 )
 from pomona.services.perception import apples as ap
+from pomona.services.perception.backends import BACKENDS
 from pomona.services.perception.masks import Segmentation, as_segmentation
 from pomona.services.perception.oracle import (
     FRAME_SOURCES,
@@ -302,7 +303,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--threads", type=int, default=1,
                    help="CPU threads for inference (default 1: on a busy 2-core machine more threads are slower)")
-    p.add_argument("--backend", choices=("auto", "torch", "onnx"), default="auto",
+    p.add_argument("--backend", choices=BACKENDS, default="auto",
                    help="inference backend: torch (CPU or CUDA), onnx (onnxruntime, CPU) or auto "
                         "(onnx on CPU when onnxruntime is installed, else torch)")
     p.add_argument("--threshold", action="append", metavar="CLASS=P",
