@@ -167,6 +167,7 @@ def test_onnx_export_is_tagged_with_its_weights_and_remade_when_stale(weights, t
     onnx_file = tmp_path / "m.onnx"
     seg = Segmenter(weights, backend="onnx", onnx_path=onnx_file, num_threads=1)
     assert onnx_source_sha256(onnx_file) == seg.sha256
+    assert [p.name for p in tmp_path.iterdir()] == ["m.onnx"]  # written once, no temporary file left
     onnx_file.write_bytes(b"not an onnx model")  # stale or broken: made again, not loaded
     again = Segmenter(weights, backend="onnx", onnx_path=onnx_file, num_threads=1)
     assert onnx_source_sha256(onnx_file) == again.sha256
