@@ -21,7 +21,6 @@ Post-processing (pure functions below, shared by the torch and ONNX backends):
 from __future__ import annotations
 
 import hashlib
-import io
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -405,29 +404,26 @@ def export_onnx(model: PomonaSegNet, path: str | os.PathLike[str], height: int =
 
     ``source_sha256`` (the weights' checksum) is stored in the model's metadata as
     ``pomona_source_sha256``, so that a stale export can be told from a fresh one.
-    The export is made in memory and written once, through a temporary file renamed over ``path``,
-    so a reader never sees a half-written or untagged model.
+    The export and its tag are made in a temporary file next to ``path``, which is then renamed over
+    it, so a reader never sees a half-written or untagged model at ``path``.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     wrapper = _OnnxWrapper(model.eval()).cpu()
     x = torch.zeros(1, 3, height, width)
-    buf = io.BytesIO()
-    torch.onnx.export(
-        wrapper, (x,), buf, input_names=["image"], output_names=["semantic", "heatmap", "offset"],
-        opset_version=17, dynamo=False,
-    )
-    data = buf.getvalue()
-    if source_sha256 is not None:
-        import onnx
-
-        proto = onnx.load_from_string(data)
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = ONNX_SOURCE_KEY, source_sha256
-        data = proto.SerializeToString()
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        tmp.write_bytes(data)
+        torch.onnx.export(
+            wrapper, (x,), str(tmp), input_names=["image"], output_names=["semantic", "heatmap", "offset"],
+            opset_version=17, dynamo=False,
+        )
+        if source_sha256 is not None:
+            import onnx
+
+            proto = onnx.load(str(tmp))
+            entry = proto.metadata_props.add()
+            entry.key, entry.value = ONNX_SOURCE_KEY, source_sha256
+            tmp.write_bytes(proto.SerializeToString())
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
