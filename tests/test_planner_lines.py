@@ -32,7 +32,7 @@ def line_case():
 def test_a_line_to_the_edge_of_the_workspace_is_tracked_in_finer_steps(line_case):
     ik, pre, grasp, sols = line_case
     coarse = [straight_line(ik, q, pre, grasp, max_halvings=0) for q in sols]
-    fine = [straight_line(ik, q, pre, grasp) for q in sols]
+    fine = [straight_line(ik, q, pre, grasp, max_halvings=PlannerConfig().line_max_halvings) for q in sols]
     assert any(c is None and f is not None for c, f in zip(coarse, fine, strict=True))
     for line in (f for f in fine if f is not None):
         assert np.max(np.abs(np.diff(line, axis=0))) <= 0.15 + 1e-12
@@ -54,7 +54,7 @@ def test_lines_that_needed_no_halving_are_unchanged(line_case):
     mid = IkTarget(SHOULDER_CENTRE_BASE_M + 0.5 * AXIS, AXIS)
     start = pregrasp_target(mid, 0.10)
     q = solve_many(ik, start, [np.array(START_JOINTS_RAD), *sols])[0]
-    a, b = straight_line(ik, q, start, mid, max_halvings=0), straight_line(ik, q, start, mid)
+    a, b = straight_line(ik, q, start, mid, max_halvings=0), straight_line(ik, q, start, mid, max_halvings=3)
     assert a is not None and b is not None
     np.testing.assert_array_equal(a, b)
 
