@@ -262,6 +262,12 @@ class TypedPublisher(Generic[M]):
         self._check(msg)
         self._pub.put(msg.encode(compress_images=self.compress_images))
 
+    def matched(self) -> bool:
+        """Whether a subscriber on this key is known to the session now (zenoh's matching status:
+        a message put before the subscriber's declaration has reached this session is not delivered)."""
+        # (zenoh's stubs type matching_status as bool; at run time it is a MatchingStatus)
+        return bool(self._pub.matching_status.matching)  # type: ignore[attr-defined]
+
     def undeclare(self) -> None:
         self._pub.undeclare()
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 import zenoh
 from pomona.common.keys import KeySpace
-from pomona.common.messages import ErrorReply, FsmState, StopReply, StopRequest
+from pomona.common.messages import ErrorReply, FsmState, HarvestAttempt, StopReply, StopRequest
 from pomona.common.service import Periodic, run_service, service_parser, transport_config_from_args
 from pomona.common.transport import (
     LatchedPublisher,
@@ -177,6 +177,19 @@ def test_tls_with_a_private_ca(tmp_path: Path) -> None:
 
 
 # --------------------------------------------------------------------------- pub/sub
+
+def test_publisher_knows_when_a_subscriber_matches(pair) -> None:
+    a, b, ks = pair
+    pub = TypedPublisher(a, ks.orchestrator_attempt, HarvestAttempt)
+    try:
+        assert not pub.matched()  # nobody listens on this key yet
+        sub = subscribe(b, ks.orchestrator_attempt, HarvestAttempt, lambda m: None)
+        wait_until(pub.matched)
+        sub.undeclare()
+        wait_until(lambda: not pub.matched())
+    finally:
+        pub.undeclare()
+
 
 def test_typed_publish_subscribe_and_latest(pair) -> None:
     a, b, ks = pair

@@ -78,8 +78,10 @@ def trajectory(label: str, q0: np.ndarray, q1: np.ndarray, n: int = 12) -> Joint
                            np.zeros_like(q), np.zeros_like(q))
 
 
-def publish_run(session, ks: KeySpace, *, n_frames: int = 5, period_s: float = 0.15) -> dict[str, int]:
-    """Publish a few frames and one pick; returns how many messages of each kind went out."""
+def publish_run(session, ks: KeySpace, *, n_frames: int = 5, period_s: float = 0.15,
+                match_timeout_s: float = 10.0) -> dict[str, int]:
+    """Publish a few frames and one pick, once a subscriber matches every key (or after
+    ``match_timeout_s``); returns how many messages of each kind went out."""
     q_home = np.array(rd.NAMED_POSES["home"], float) if "home" in rd.NAMED_POSES else np.zeros(6)
     q_goal = q_home + np.array([0.3, -0.2, 0.2, 0.0, 0.3, 0.0])
     pubs = {
@@ -94,6 +96,11 @@ def publish_run(session, ks: KeySpace, *, n_frames: int = 5, period_s: float = 0
     clouds = {c: TypedPublisher(session, ks.perception_cloud(c), LabeledPointCloud)
               for c in (PixelClass.LEAVES, PixelClass.APPLE, PixelClass.BRANCH, PixelClass.METAL_WIRE)}
     sent = dict.fromkeys([*pubs, "cloud"], 0)
+    # a put made before the subscriber's declaration reaches this session is lost, so the first FSM
+    # state could go missing (seen once: 5 of 6 transitions recorded); wait until every key is matched
+    deadline = time.monotonic() + match_timeout_s
+    while not all(p.matched() for p in [*pubs.values(), *clouds.values()]) and time.monotonic() < deadline:
+        time.sleep(0.02)
     try:
         states = ["HOME", "INIT", "GET_APPLE_POSE", "PLAN_AND_EXECUTE", "GRASP", "PLACE"]
         prev = "SETUP"
