@@ -105,6 +105,11 @@ class Message:
 
     SCHEMA: ClassVar[str] = ""
     VERSION: ClassVar[int] = 1
+    # True for a stream in which only the newest sample matters (camera frames, joint states):
+    # a publisher drops it when the link is congested rather than wait. Every other message is
+    # an event (an FSM transition, an attempt record, a trajectory) and is never dropped: its
+    # publisher waits for room (zenoh congestion control BLOCK). See transport.TypedPublisher.
+    DROP_WHEN_CONGESTED: ClassVar[bool] = False
 
     def __eq__(self, other: object) -> bool:
         if type(self) is not type(other):

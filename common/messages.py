@@ -97,6 +97,7 @@ class RgbdFrame(Message):
     """One colour image with depth aligned to it, and the camera pose when it was taken."""
 
     SCHEMA = "RgbdFrame"
+    DROP_WHEN_CONGESTED = True  # a stream: only the newest matters
     stamp_ns: int
     seq: int
     frame_id: str  # "camera_color_optical_frame"
@@ -134,6 +135,7 @@ class CaptureRequest(Message):
 @register
 class JointState(Message):
     SCHEMA = "JointState"
+    DROP_WHEN_CONGESTED = True  # a stream: only the newest matters
     stamp_ns: int
     names: list[str]
     position_rad: np.ndarray = array_field("<f8", (None,))
@@ -149,6 +151,7 @@ class JointState(Message):
 @register
 class GripperState(Message):
     SCHEMA = "GripperState"
+    DROP_WHEN_CONGESTED = True  # a stream: only the newest matters
     stamp_ns: int
     position: float  # Kortex convention: 0 = open, 1 = closed
     width_m: float  # distance between the fingertips
@@ -224,6 +227,7 @@ class Heartbeat(Message):
     """Sent by the caller of a trajectory while it still wants the motion to go on."""
 
     SCHEMA = "Heartbeat"
+    DROP_WHEN_CONGESTED = True  # a stream: only the newest matters
     sender: str
     stamp_ns: int
     request_id: str = ""
@@ -270,6 +274,7 @@ class StopReply(Message):
 @register
 class LabeledPointCloud(Message):
     SCHEMA = "LabeledPointCloud"
+    DROP_WHEN_CONGESTED = True  # a stream: only the newest matters
     stamp_ns: int
     seq: int
     frame_id: str  # "world" or "camera_color_optical_frame"
@@ -315,6 +320,7 @@ class LabelImage(Message):
     """Compact per-pixel labels for dashboards."""
 
     SCHEMA = "LabelImage"
+    DROP_WHEN_CONGESTED = True  # a stream: only the newest matters
     stamp_ns: int
     seq: int
     class_id: np.ndarray = array_field("|u1", (None, None))

@@ -246,13 +246,25 @@ def open_session(cfg: TransportConfig | None = None) -> zenoh.Session:
 
 # --------------------------------------------------------------------------- publish / subscribe
 
+def congestion_control_for(msg_type: type[Message]) -> zenoh.CongestionControl:
+    """DROP for a stream message (``DROP_WHEN_CONGESTED``: only the newest sample matters),
+    BLOCK for an event, so that a burst of camera frames on the same link never costs an FSM
+    transition or an attempt record (zenoh's default, DROP, lets a put be discarded once the
+    transmit queue stays full for about a millisecond)."""
+    return zenoh.CongestionControl.DROP if msg_type.DROP_WHEN_CONGESTED else zenoh.CongestionControl.BLOCK
+
+
 class TypedPublisher(Generic[M]):
+    """Publishes one message type on one key; the congestion control follows the type
+    (:func:`congestion_control_for`)."""
+
     def __init__(self, session: zenoh.Session, key: str, msg_type: type[M], *, compress_images: bool = False,
                  express: bool = False) -> None:
         self.key = key
         self.msg_type = msg_type
         self.compress_images = compress_images
-        self._pub = session.declare_publisher(key, express=express)
+        self._pub = session.declare_publisher(key, express=express,
+                                              congestion_control=congestion_control_for(msg_type))
 
     def _check(self, msg: M) -> None:
         if not isinstance(msg, self.msg_type):

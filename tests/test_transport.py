@@ -13,10 +13,21 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
+from pomona.common import transport
+from pomona.common.codec import SCHEMAS
 from pomona.common.keys import KeySpace
-from pomona.common.messages import ErrorReply, FsmState, HarvestAttempt, StopReply, StopRequest
+from pomona.common.messages import (
+    CameraIntrinsics,
+    ErrorReply,
+    FsmState,
+    HarvestAttempt,
+    RgbdFrame,
+    StopReply,
+    StopRequest,
+)
 from pomona.common.service import Periodic, run_service, service_parser, transport_config_from_args
 from pomona.common.transport import (
     LatchedPublisher,
@@ -189,6 +200,70 @@ def test_publisher_knows_when_a_subscriber_matches(pair) -> None:
         wait_until(lambda: not pub.matched())
     finally:
         pub.undeclare()
+
+
+def test_only_stream_messages_may_be_dropped() -> None:
+    streams = {name for name, cls in SCHEMAS.items() if cls.DROP_WHEN_CONGESTED}
+    assert streams == {"RgbdFrame", "JointState", "GripperState", "Heartbeat", "LabeledPointCloud", "LabelImage"}
+    for cls in SCHEMAS.values():
+        want = zenoh.CongestionControl.DROP if cls.DROP_WHEN_CONGESTED else zenoh.CongestionControl.BLOCK
+        assert transport.congestion_control_for(cls) == want, cls.SCHEMA
+
+
+def _burst(a: zenoh.Session, b: zenoh.Session, ks: KeySpace, n: int = 40) -> list[int]:
+    """n large camera frames, each followed by an FSM state, while the subscribing session is
+    stalled (its first frame callback holds zenoh's receiving thread up to 2 s), so the link
+    congests for certain; returns the stamps of the FSM states that arrived."""
+    got: list[int] = []
+    release, first = threading.Event(), threading.Event()
+
+    def stall_once(_sample: zenoh.Sample) -> None:
+        if not first.is_set():
+            first.set()
+            release.wait(2.0)
+
+    # indirect=False: the callback runs on the network thread itself (not a Python worker fed
+    # by a queue), so while it waits nothing more is read from the link
+    stalled = b.declare_subscriber(ks.camera_frame, zenoh.handlers.Callback(stall_once, indirect=False))
+    sub = subscribe(b, ks.orchestrator_state, FsmState, lambda m: got.append(m.stamp_ns))
+    # frames go out pre-encoded, with a stream's congestion control; FSM states through the
+    # TypedPublisher under test; the last state (-1) on a BLOCK publisher marks the end: the
+    # link keeps order, so once it is in, every state that survived is in
+    frames = a.declare_publisher(ks.camera_frame, congestion_control=transport.congestion_control_for(RgbdFrame))
+    states = TypedPublisher(a, ks.orchestrator_state, FsmState)
+    end = a.declare_publisher(ks.orchestrator_state, congestion_control=zenoh.CongestionControl.BLOCK)
+    try:
+        wait_until(lambda: states.matched())
+        k = CameraIntrinsics(640, 480, 600.0, 600.0, 320.0, 240.0)
+        rng = np.random.default_rng(0)  # incompressible: each frame is 1.5 MB on the wire
+        frame = RgbdFrame(0, 0, "camera_color_optical_frame", rng.integers(0, 255, (480, 640, 3), np.uint8),
+                          rng.integers(0, 4000, (480, 640), np.uint16), 0.001, k).encode()
+        for i in range(n):
+            frames.put(frame)
+            states.put(FsmState(stamp_ns=i, state="HOME"))
+        release.set()
+        end.put(FsmState(stamp_ns=-1, state="HOME").encode())
+        wait_until(lambda: got[-1:] == [-1], timeout_s=10.0)
+    finally:
+        release.set()
+        for e in (stalled, sub, frames, states, end):
+            e.undeclare()
+    return got[:-1]
+
+
+def test_events_survive_a_burst_of_frames(pair) -> None:
+    """A congested link may drop camera frames, never FSM transitions (BLOCK for events)."""
+    a, b, ks = pair
+    assert _burst(a, b, ks) == list(range(40))
+
+
+def test_the_burst_does_congest_the_link(pair, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same burst with zenoh's default for the events too (DROP) loses some: so the test
+    above checks the congestion control, not a link that never fills."""
+    a, b, ks = pair
+    monkeypatch.setattr(transport, "congestion_control_for", lambda _t: zenoh.CongestionControl.DROP)
+    got = _burst(a, b, ks)
+    assert len(got) < 40
 
 
 def test_typed_publish_subscribe_and_latest(pair) -> None:

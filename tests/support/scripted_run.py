@@ -96,8 +96,9 @@ def publish_run(session, ks: KeySpace, *, n_frames: int = 5, period_s: float = 0
     clouds = {c: TypedPublisher(session, ks.perception_cloud(c), LabeledPointCloud)
               for c in (PixelClass.LEAVES, PixelClass.APPLE, PixelClass.BRANCH, PixelClass.METAL_WIRE)}
     sent = dict.fromkeys([*pubs, "cloud"], 0)
-    # a put made before the subscriber's declaration reaches this session is lost, so the first FSM
-    # state could go missing (seen once: 5 of 6 transitions recorded); wait until every key is matched
+    # a put made before the subscriber's declaration reaches this session is lost: wait until every
+    # key is matched. (FSM states and attempts are events, published with congestion control BLOCK,
+    # so a frame burst on a loaded machine cannot drop one either: CI once recorded 5 of 6 states.)
     deadline = time.monotonic() + match_timeout_s
     while not all(p.matched() for p in [*pubs.values(), *clouds.values()]) and time.monotonic() < deadline:
         time.sleep(0.02)
