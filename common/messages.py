@@ -274,7 +274,6 @@ class StopReply(Message):
 @register
 class LabeledPointCloud(Message):
     SCHEMA = "LabeledPointCloud"
-    DROP_WHEN_CONGESTED = True  # a stream: only the newest matters
     stamp_ns: int
     seq: int
     frame_id: str  # "world" or "camera_color_optical_frame"
@@ -320,7 +319,6 @@ class LabelImage(Message):
     """Compact per-pixel labels for dashboards."""
 
     SCHEMA = "LabelImage"
-    DROP_WHEN_CONGESTED = True  # a stream: only the newest matters
     stamp_ns: int
     seq: int
     class_id: np.ndarray = array_field("|u1", (None, None))

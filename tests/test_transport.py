@@ -204,7 +204,7 @@ def test_publisher_knows_when_a_subscriber_matches(pair) -> None:
 
 def test_only_stream_messages_may_be_dropped() -> None:
     streams = {name for name, cls in SCHEMAS.items() if cls.DROP_WHEN_CONGESTED}
-    assert streams == {"RgbdFrame", "JointState", "GripperState", "Heartbeat", "LabeledPointCloud", "LabelImage"}
+    assert streams == {"RgbdFrame", "JointState", "GripperState", "Heartbeat"}
     for cls in SCHEMAS.values():
         want = zenoh.CongestionControl.DROP if cls.DROP_WHEN_CONGESTED else zenoh.CongestionControl.BLOCK
         assert transport.congestion_control_for(cls) == want, cls.SCHEMA
