@@ -60,3 +60,23 @@ def test_seen_apples_counts_only_reachable_apples_showing_enough():
     assert len(seen["start"] | seen["down"]) <= n_reachable
     loose, _ = views.seen_apples(1090, {"start": np.zeros(6)}, min_pixels=1)
     assert seen["start"] <= loose["start"]
+
+
+@pytest.mark.slow
+def test_every_default_view_is_a_pose_the_arm_can_hold():
+    """Each built-in observation pose is within the joint limits and touches nothing hard in the twin
+    (held-out seeds, the station and trees of generated scenes)."""
+    from pomona.common import robot_description as rd
+    from pomona.services.orchestrator.service import DEFAULT_VIEW_OFFSETS_RAD
+    from pomona.sim.generate import START_JOINTS_RAD, generate_scene
+    from pomona.sim.world import World
+
+    lo, hi = rd.lower_limits_rad(), rd.upper_limits_rad()
+    for seed in (1090, 1100):
+        w = World(generate_scene(seed))
+        for k, offset in enumerate(DEFAULT_VIEW_OFFSETS_RAD):
+            q = np.asarray(START_JOINTS_RAD) + np.asarray(offset)
+            assert np.all(q >= lo) and np.all(q <= hi), f"view {k}: {q} outside the joint limits"
+            w.set_arm(q)
+            hard = [c for c in w.contacts() if w.built.geoms.hard[c.other_geom]]
+            assert not hard, f"seed {seed}, view {k} touches something hard: {hard[:3]}"

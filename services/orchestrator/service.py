@@ -65,17 +65,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # Observation poses as joint offsets from the start pose (rad), in the order they are visited.
-# Chosen greedily by `pomona bench views --seeds 1090-1097` (held-out twin seeds the harvest
-# benchmark does not use; see docs/ARM.md): each next view adds the most reachable apples seen
-# (>= 200 px) that earlier views do not show. The two looking down at the canopy front are camera
-# poses solved by IK (bench/views.py: CAMERA_TARGETS). Reachable apples seen over those 8 scenes
-# (67): start pose 18, +view 2: 56, +view 3: 60, +view 4: 62. The views before session 5 (start, wrist
-# roll joint_4 +0.4, base pan joint_1 -0.6, wrist pitch joint_5 -0.4) showed 38.
+# Chosen greedily by `pomona bench views` on held-out twin seeds that the harvest benchmark does not
+# use (see docs/ARM.md): each next view adds the most reachable apples seen (>= 200 px) that the
+# earlier views do not show. All but the start pose and the base pan are camera poses solved by IK
+# (bench/views.py: CAMERA_TARGETS). The first four were chosen on seeds 1090-1097; the last two were
+# added from `pomona bench views --seeds 1090-1105` (2026-12-17). Reachable apples seen on those 16
+# seeds (141): start pose 37, +view 2: 102, +view 3: 118, +view 4: 122, +view 5: 129, +view 6: 132.
+# The views before session 5 (start, wrist roll joint_4 +0.4, base pan joint_1 -0.6, wrist pitch
+# joint_5 -0.4) showed 38 of the 67 reachable apples of seeds 1090-1097 (the first four now: 62).
 DEFAULT_VIEW_OFFSETS_RAD: tuple[tuple[float, ...], ...] = (
     (0.0, 0.0, 0.0, 0.0, 0.0, 0.0),  # the thesis's start pose
     (-1.18, -0.21, -1.22, 1.52, 0.8, -0.74),  # camera at (0, -0.05, 1.35) m, 35 deg down, at the row
     (-0.77, -0.05, -0.95, 1.63, 0.43, -0.74),  # the same point, 20 deg down, 30 deg to -x
     (-0.6, 0.0, 0.0, 0.0, 0.0, 0.0),  # base pan (joint_1 -0.6)
+    (-1.58, -0.21, -1.23, 1.4, 0.81, -0.74),  # camera at (0, -0.05, 1.35) m, 35 deg down, 30 deg to +x
+    (0.34, 0.05, -0.26, 1.02, 0.66, 0.04),  # camera at (0, 0.10, 1.15) m, 50 deg down, 30 deg to -x
 )
 
 
