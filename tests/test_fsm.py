@@ -464,6 +464,8 @@ def test_pause_and_resume_in_idle_and_resume_without_pause():
     ({"max_failures_per_apple": 0}, "max_failures_per_apple"),
     ({"max_step_retries": -1}, "max_step_retries"),
     ({"match_tolerance_m": 0.0}, "match_tolerance_m"),
+    # a survey of every view would use up every scene update, and nothing would ever be picked
+    ({"n_views": 6, "survey": True, "max_scene_updates": 6}, "6 scene updates for 6 views"),
 ])
 def test_bad_config_is_refused(kwargs, match):
     with pytest.raises(ValueError, match=match):

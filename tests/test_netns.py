@@ -42,7 +42,7 @@ LINK_DOWN_S = 5.0
 
 def _config(tmp: Path, rid: str) -> StackConfig:
     orch = ("--records", str(tmp / "attempts.jsonl"), "--summary", str(tmp / "summary.json"), "--no-autostart",
-            "--quiet", "--max-scene-updates", "6")
+            "--quiet", "--views", "4", "--max-scene-updates", "6")  # a survey of 4 views, then 2 updates to pick
     return StackConfig(robot_id=rid, seed=SEED, perception="oracle", time_factor=0.0, orchestrator_args=orch,
                        log_dir=str(tmp / "logs"), echo=())
 

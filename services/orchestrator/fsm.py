@@ -94,6 +94,10 @@ class FsmConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.max_step_retries < 0:
             raise ValueError(f"max_step_retries must be >= 0, got {self.max_step_retries}")
+        if self.survey and self.n_views > 1 and self.max_scene_updates <= self.n_views:
+            raise ValueError(f"max_scene_updates must be greater than n_views with survey on (the survey alone takes "
+                             f"one scene update per view, so nothing would be picked): got {self.max_scene_updates} "
+                             f"scene updates for {self.n_views} views")
         if not self.match_tolerance_m > 0:
             raise ValueError("match_tolerance_m must be positive")
 

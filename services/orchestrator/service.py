@@ -106,10 +106,13 @@ def config_from_args(args: argparse.Namespace) -> RunnerConfig:
         if not 1 <= args.views <= len(DEFAULT_VIEW_OFFSETS_RAD):
             raise SystemExit(f"--views must be in 1..{len(DEFAULT_VIEW_OFFSETS_RAD)}, got {args.views}")
         views = DEFAULT_VIEW_OFFSETS_RAD[:args.views]
-    fcfg = fsm.FsmConfig(n_views=len(views), perceive=args.perceive, order=args.order, max_failures_per_apple=args.max_failures,
-                         skip_permanent_refusals=not args.retry_refusals, survey=args.survey,
-                         max_step_retries=args.max_step_retries, max_scene_updates=args.max_scene_updates,
-                         base_position_m=(base[0], base[1], base[2]))
+    try:
+        fcfg = fsm.FsmConfig(n_views=len(views), perceive=args.perceive, order=args.order,
+                             max_failures_per_apple=args.max_failures, skip_permanent_refusals=not args.retry_refusals,
+                             survey=args.survey, max_step_retries=args.max_step_retries,
+                             max_scene_updates=args.max_scene_updates, base_position_m=(base[0], base[1], base[2]))
+    except ValueError as exc:
+        raise SystemExit(f"pomona orchestrator: {exc}") from None
     return RunnerConfig(fsm=fcfg, timeouts=Timeouts(scene_s=args.scene_timeout_s), records_path=args.records,
                         judge=args.judge, home_rad=home, view_offsets_rad=views, speed_scale=args.speed_scale, planner=args.planner,
                         plan_timeout_s=args.plan_timeout_s, wait_services_s=args.wait_services_s,
