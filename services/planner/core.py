@@ -537,10 +537,11 @@ class Planner:
         extra = [apple.centre_base_m - tool0, apple.centre_base_m - SHOULDER_CENTRE_BASE_M]
         extra = [e / np.linalg.norm(e) for e in extra if np.linalg.norm(e) > 1e-6]
         # leaves as a cost: within each ring of tilts, the approach line through fewer leaf voxels first
-        ring1 = sorted(axes[1:9], key=lambda a: line_leaf_voxels(self.scene, apple.centre_base_m, a, cfg.backoff_m))
-        ring2 = sorted(axes[9:], key=lambda a: line_leaf_voxels(self.scene, apple.centre_base_m, a, cfg.backoff_m))
-        ring3 = sorted(self._last_resort_axes(apple.centre_base_m, extra, [*axes, *extra]) if tight else [],
-                       key=lambda a: line_leaf_voxels(self.scene, apple.centre_base_m, a, cfg.backoff_m))
+        def fewer_leaves_first(ring: list[np.ndarray]) -> list[np.ndarray]:
+            return sorted(ring, key=lambda a: line_leaf_voxels(self.scene, apple.centre_base_m, a, cfg.backoff_m))
+
+        ring1, ring2 = fewer_leaves_first(axes[1:9]), fewer_leaves_first(axes[9:])
+        ring3 = fewer_leaves_first(self._last_resort_axes(apple.centre_base_m, extra, [*axes, *extra])) if tight else []
         for k, axis in enumerate([axes[0], *extra, *ring1, *ring2, *ring3]):
             if k == 9 + len(extra) and n_ik == 0:
                 break  # nothing within the first ring of tilts: give up early
@@ -625,7 +626,6 @@ class Planner:
             raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id}: no IK for any pre-grasp "
                               f"within {cfg.approach_cone_deg:g} deg of the approach axis", problem)
         raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id}: no IK along the approach line", problem)
-
 
     def _last_resort_axes(self, centre_base_m: np.ndarray, extra: list[np.ndarray],
                           tried: list[np.ndarray]) -> list[np.ndarray]:
