@@ -30,9 +30,9 @@ from pomona.services.planner.goals import (
     IkTarget,
     approach_axes,
     default_seeds,
+    level_rolls,
     out_of_reach,
     pregrasp_target,
-    solve_horizontal_closing,
     solve_many,
 )
 from pomona.services.planner.ompl_planner import PlanningFailed, plan_joint_path
@@ -554,9 +554,9 @@ class Planner:
             pre = pregrasp_target(grasp, cfg.backoff_m)
             if out_of_reach(grasp) or out_of_reach(pre):
                 continue
-            level = solve_horizontal_closing(self.ik, pre, seeds)  # fingers closing level first
-            free_roll = [q for q in solve_many(self.ik, pre, seeds)
-                         if all(np.max(np.abs(q - o)) > 0.05 for o in level)]
+            any_roll = solve_many(self.ik, pre, seeds)
+            level = level_rolls(self.ik, pre, any_roll, q0, req.speed_scale)  # fingers closing level first
+            free_roll = [q for q in any_roll if all(np.max(np.abs(q - o)) > 0.05 for o in level)]
             sols = level + free_roll
             n_ik += len(sols)
             found += sols

@@ -14,6 +14,7 @@ from pomona.common import frames
 from pomona.common import ik as ik_lib
 from pomona.common import robot as robot_lib
 from pomona.common import robot_description as rd
+from pomona.services.planner import timing
 
 LOWER = rd.lower_limits_rad()
 UPPER = rd.upper_limits_rad()
@@ -76,7 +77,10 @@ def solve_many(solver: IkSolver, target: IkTarget, seeds: list[np.ndarray], dedu
 def solve_horizontal_closing(solver: IkSolver, target: IkTarget, seeds: list[np.ndarray],
                              max_solutions: int = 4) -> list[np.ndarray]:
     """IK with the fingers closing horizontally (tool x level, both signs): the gripper's narrow side
-    then faces the twig the apple hangs from. Empty for a vertical approach."""
+    then faces the twig the apple hangs from. Empty for a vertical approach.
+
+    Full-pose IK from every seed, for each sign. The planner uses :func:`level_rolls` instead, which
+    gets the same poses from approach-mode solutions without iterating; this stays as its reference."""
     z = target.approach_base / np.linalg.norm(target.approach_base)
     h = np.cross([0.0, 0.0, 1.0], z)
     if np.linalg.norm(h) < 1e-3:
@@ -89,6 +93,41 @@ def solve_horizontal_closing(solver: IkSolver, target: IkTarget, seeds: list[np.
         for r in solver.solver.solve_all(prob, seeds, rng=None, max_solutions=max_solutions // 2,
                                          min_separation_rad=0.05):
             out.append(r.q)
+    return out
+
+
+def level_rolls(solver: IkSolver, target: IkTarget, sols: list[np.ndarray], q_from: np.ndarray,
+                speed_scale: float, max_per_side: int = 2) -> list[np.ndarray]:
+    """The fingers closing horizontally (tool x level, both signs, as :func:`solve_horizontal_closing`),
+    made from approach-mode solutions ``sols`` by turning joint_6 alone.
+
+    joint_6 turns about tool_frame's z axis, and tool_frame lies on that axis (``robot_description``:
+    tool_frame is 0.13 m along end_effector_link's z), so turning it keeps the tool's position and
+    approach axis and rolls tool x about z. Every pose with the approach axis and a level x is therefore
+    one of these, for some approach-mode branch. Each solution gives the joint_6 values within the limit
+    that put tool x on +h and on -h (h = world z x approach, in base_link); per side, the ``max_per_side``
+    distinct ones fastest to reach from ``q_from`` (``timing.edge_duration_s``) are kept, +h first.
+    Empty for a vertical approach."""
+    z = target.approach_base / np.linalg.norm(target.approach_base)
+    h = np.cross([0.0, 0.0, 1.0], z)
+    if np.linalg.norm(h) < 1e-3:
+        return []
+    h = h / np.linalg.norm(h)
+    robot = solver.solver.robot
+    out: list[np.ndarray] = []
+    for side in (h, -h):
+        cands: list[np.ndarray] = []
+        for q in sols:
+            x = robot.fk(q)[:3, 0]
+            turn = float(np.arctan2(np.cross(x, side) @ z, x @ side))
+            for q6 in (q[5] + turn, q[5] + turn - 2 * np.pi, q[5] + turn + 2 * np.pi):
+                if LOWER[5] <= q6 <= UPPER[5]:
+                    qq = q.copy()
+                    qq[5] = q6
+                    if all(np.max(np.abs(qq - o)) > 0.05 for o in cands):
+                        cands.append(qq)
+        cands.sort(key=lambda qq: timing.edge_duration_s(q_from, qq, speed_scale))
+        out += cands[:max_per_side]
     return out
 
 
