@@ -31,3 +31,45 @@ def test_coverage_tells_a_twig_the_views_saw_from_one_they_did_not():
     assert rows["tree0_s61"]["covered"] == 0.0 and rows["tree0_s61"]["median_distance_mm"] > 50
     with pytest.raises(ValueError, match="does not have"):
         twig_coverage.coverage(1070, {"tree9_s0": "x"})
+
+
+def _flat_render(depth_m: float, cls: int):
+    """A 64x48 render of a wall ``depth_m`` in front of a camera at the origin looking along world z."""
+    import numpy as np
+    from pomona.common.frames import matrix_to_pose
+    from pomona.common.messages import CameraIntrinsics, RgbdFrame, SimRenderReply
+
+    K = CameraIntrinsics(64, 48, 50.0, 50.0, 32.0, 24.0)
+    frame = RgbdFrame(0, 0, "camera_color_optical_frame", np.zeros((48, 64, 3), np.uint8),
+                      np.full((48, 64), round(depth_m * 1000), np.uint16), 0.001, K, matrix_to_pose(np.eye(4)))
+    return SimRenderReply(frame, 0.0, np.full((48, 64), cls, np.uint8), None)
+
+
+def test_axis_visibility_tells_seen_occluded_and_out_of_view_points():
+    import numpy as np
+    from pomona.common.messages import PixelClass
+
+    pts = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [5.0, 0.0, 1.0], [0.0, 0.0, 2.9]])
+    # a wall at 1.5 m: the point at 1 m is in front of it (seen); behind the camera, outside the image,
+    # or (2.9 m) behind the wall
+    seen, occluded, in_front = twig_coverage.axis_visibility(pts, 0.003, [_flat_render(1.5, PixelClass.LEAVES)], 3.0)
+    assert seen.tolist() == [True, False, False, False]
+    assert occluded.tolist() == [False, False, False, True]
+    assert in_front == {"leaves": 1}
+    # a second view that sees the far point makes it seen; the depth limit puts it out of view
+    seen, occluded, _ = twig_coverage.axis_visibility(pts, 0.003, [_flat_render(1.5, PixelClass.LEAVES),
+                                                                   _flat_render(2.95, PixelClass.BRANCH)], 3.0)
+    assert seen.tolist() == [True, False, False, True] and not occluded.any()
+    seen, occluded, _ = twig_coverage.axis_visibility(pts, 0.003, [_flat_render(1.5, PixelClass.LEAVES)], 2.0)
+    assert not seen[3] and not occluded[3]
+
+
+@pytest.mark.slow
+def test_visibility_tells_a_twig_in_sight_from_one_no_view_pointed_at():
+    """The same two twigs: tree0_s19 is in sight of some view along most of its axis (the rest behind
+    leaves), tree0_s61 in no view's image at all."""
+    rows = {r["branch"]: r for r in twig_coverage.coverage(1070, {"tree0_s19": "x", "tree0_s61": "to_pregrasp"},
+                                                           SESSION4_VIEWS, visibility=True)}
+    assert rows["tree0_s19"]["seen"] > 0.5 and rows["tree0_s19"]["out_of_view"] == 0.0
+    assert set(rows["tree0_s19"]["in_front"]) <= {"leaves", "apple", "branch"}
+    assert rows["tree0_s61"]["out_of_view"] == 1.0 and rows["tree0_s61"]["seen"] == 0.0
