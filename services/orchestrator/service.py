@@ -80,6 +80,7 @@ DEFAULT_VIEW_OFFSETS_RAD: tuple[tuple[float, ...], ...] = (
     (-0.6, 0.0, 0.0, 0.0, 0.0, 0.0),  # base pan (joint_1 -0.6)
     (-1.58, -0.21, -1.23, 1.4, 0.81, -0.74),  # camera at (0, -0.05, 1.35) m, 35 deg down, 30 deg to +x
     (0.34, 0.05, -0.26, 1.02, 0.66, 0.04),  # camera at (0, 0.10, 1.15) m, 50 deg down, 30 deg to -x
+    (0.0, 0.0, 0.0, -0.3, -0.5, 0.0),  # camera at (-0.05, 0.10, 1.29) m, 37 deg UP: the canopy front above the arm
 )
 
 
