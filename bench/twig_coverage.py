@@ -12,9 +12,10 @@ A point counts as covered when a voxel centre lies within half a voxel diagonal 
 radius of it. Apples picked during the run are not removed (they do not change branch voxels).
 
 With ``--visibility`` each hit segment's axis points are also looked up in every observation render:
-*out of view* (behind the camera, outside the image, or beyond the depth limit), *occluded* (the
-render's depth at that pixel is nearer than the branch's front surface by more than
-``OCCLUSION_TOL_M``; the class of the pixel in front is counted), or *in sight*. That tells apart the
+*seen* (some render's depth at that pixel is the branch's own), *occluded* (something nearer, by more
+than ``OCCLUSION_TOL_M``; the class of the pixel in front is counted), *unresolved* (in an image, but
+the twig did not show at its pixel), or *out of view* (behind every camera, outside every image, or
+beyond the depth limit). That tells apart the
 twigs an occlusion-aware map (space behind what a view saw counted as unknown) could have kept the arm
 from, and the twigs no view pointed at.
 """
@@ -78,15 +79,18 @@ def rebuilt_scene(seed: int, view_offsets_rad: tuple[tuple[float, ...], ...] | N
 
 
 def axis_visibility(axis_world_m: np.ndarray, radius_m: float, renders: list,
-                    max_depth_m: float) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
-    """Per axis point: seen in some render (the depth there reaches the branch's front surface), and
-    occluded in every render whose image it falls in (none of them saw it); and, over the occluded
-    looks, the class of the pixel in front. A point in no render's image is neither."""
+                    max_depth_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
+    """Per axis point: *seen* in some render (the depth at its pixel is the branch's own, within its
+    radius plus ``OCCLUSION_TOL_M``); else *occluded* (in some render the depth there is nearer), or
+    else *unresolved* (in some render's image, but with no depth there or only farther: the twig did
+    not show at that pixel, thinner than it or against the sky). Also, over the occluded looks, the
+    class of the pixel in front. A point in no render's image is none of the three."""
     from pomona.common.frames import pose_to_matrix
     from pomona.common.messages import PixelClass
 
     n = len(axis_world_m)
     seen = np.zeros(n, bool)
+    nearer = np.zeros(n, bool)
     in_image = np.zeros(n, bool)
     in_front: dict[str, int] = {}
     for render in renders:
@@ -104,15 +108,18 @@ def axis_visibility(axis_world_m: np.ndarray, radius_m: float, renders: list,
         ok &= (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height) & (z - radius_m <= max_depth_m)
         idx = np.flatnonzero(ok)
         depth = frame.depth[v[idx], u[idx]].astype(float) * frame.depth_scale_m
-        front = depth > 0  # invalid depth (0): nothing measured there, so nothing in front either
-        occl = front & (depth < z[idx] - radius_m - OCCLUSION_TOL_M)
+        valid = depth > 0  # 0: nothing measured there
+        own = valid & (np.abs(depth - z[idx]) <= radius_m + OCCLUSION_TOL_M)
+        occl = valid & (depth < z[idx] - radius_m - OCCLUSION_TOL_M)
         in_image[idx] = True
-        seen[idx[~occl]] = True
+        seen[idx[own]] = True
+        nearer[idx[occl]] = True
         if render.class_id is not None:
             for c in render.class_id[v[idx[occl]], u[idx[occl]]]:
                 name = PixelClass(int(c)).name.lower()
                 in_front[name] = in_front.get(name, 0) + 1
-    return seen, in_image & ~seen, in_front
+    occluded = nearer & ~seen
+    return seen, occluded, in_image & ~seen & ~occluded, in_front
 
 
 def coverage(seed: int, hits: dict[str, str],
@@ -143,9 +150,11 @@ def coverage(seed: int, hits: dict[str, str],
         row = {"seed": seed, "branch": name, "segment": label, "radius_mm": 1e3 * b.radius_m,
                "median_distance_mm": 1e3 * float(np.median(d)), "covered": float(np.mean(d <= reach))}
         if visibility:
-            seen, occluded, in_front = axis_visibility(axis_world, b.radius_m, renders, DepthLimits().max_m)
+            seen, occluded, unresolved, in_front = axis_visibility(axis_world, b.radius_m, renders,
+                                                                   DepthLimits().max_m)
             row.update({"seen": float(np.mean(seen)), "occluded": float(np.mean(occluded)),
-                        "out_of_view": float(np.mean(~seen & ~occluded)), "in_front": in_front})
+                        "unresolved": float(np.mean(unresolved)),
+                        "out_of_view": float(np.mean(~seen & ~occluded & ~unresolved)), "in_front": in_front})
         rows.append(row)
     return rows
 
@@ -185,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
                "median_covered": float(np.median(cov)) if len(cov) else None}
     if args.visibility and rows:
         # each segment by where most of its axis is: seen by some view, occluded in every view, in none
-        kinds = ("seen", "occluded", "out_of_view")
+        kinds = ("seen", "occluded", "unresolved", "out_of_view")
         most = [kinds[int(np.argmax([r[k] for k in kinds]))] for r in rows]
         summary["mostly"] = {k: most.count(k) for k in kinds}
         in_front: dict[str, int] = {}
@@ -194,8 +203,8 @@ def main(argv: list[str] | None = None) -> int:
                 in_front[k] = in_front.get(k, 0) + v
         summary["occluded_looks_in_front"] = in_front
     for r in rows:
-        vis = (f"  seen {100 * r['seen']:3.0f} % occluded {100 * r['occluded']:3.0f} % out of view "
-               f"{100 * r['out_of_view']:3.0f} %") if "seen" in r else ""
+        vis = (f"  seen {100 * r['seen']:3.0f} % occluded {100 * r['occluded']:3.0f} % unresolved "
+               f"{100 * r['unresolved']:3.0f} % out of view {100 * r['out_of_view']:3.0f} %") if "seen" in r else ""
         print(f"  {r['seed']} {r['branch']:<14} {r['segment']:<12} r {r['radius_mm']:4.1f} mm  "
               f"nearest voxel {r['median_distance_mm']:6.0f} mm  covered {100 * r['covered']:3.0f} %{vis}")
     print(json.dumps(summary))

@@ -45,31 +45,39 @@ def _flat_render(depth_m: float, cls: int):
     return SimRenderReply(frame, 0.0, np.full((48, 64), cls, np.uint8), None)
 
 
-def test_axis_visibility_tells_seen_occluded_and_out_of_view_points():
+def test_axis_visibility_tells_seen_occluded_unresolved_and_out_of_view_points():
     import numpy as np
     from pomona.common.messages import PixelClass
 
-    pts = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [5.0, 0.0, 1.0], [0.0, 0.0, 2.9]])
-    # a wall at 1.5 m: the point at 1 m is in front of it (seen); behind the camera, outside the image,
-    # or (2.9 m) behind the wall
-    seen, occluded, in_front = twig_coverage.axis_visibility(pts, 0.003, [_flat_render(1.5, PixelClass.LEAVES)], 3.0)
-    assert seen.tolist() == [True, False, False, False]
-    assert occluded.tolist() == [False, False, False, True]
+    pts = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [5.0, 0.0, 1.0], [0.0, 0.0, 2.9], [0.0, 0.0, 0.5]])
+    # a surface at 1 m: the point there is seen; behind the camera or outside the image: out of view;
+    # at 2.9 m behind the surface: occluded; at 0.5 m, in front of it, yet the depth there is not its
+    # own (the twig did not show at that pixel): unresolved
+    seen, occluded, unresolved, in_front = twig_coverage.axis_visibility(
+        pts, 0.003, [_flat_render(1.0, PixelClass.LEAVES)], 3.0)
+    assert seen.tolist() == [True, False, False, False, False]
+    assert occluded.tolist() == [False, False, False, True, False]
+    assert unresolved.tolist() == [False, False, False, False, True]
     assert in_front == {"leaves": 1}
+    # no depth at all (sky): nothing is seen or occluded, everything in the image is unresolved
+    seen, occluded, unresolved, _ = twig_coverage.axis_visibility(pts, 0.003, [_flat_render(0.0, PixelClass.BACKGROUND)],
+                                                                  3.0)
+    assert not seen.any() and not occluded.any() and unresolved.tolist() == [True, False, False, True, True]
     # a second view that sees the far point makes it seen; the depth limit puts it out of view
-    seen, occluded, _ = twig_coverage.axis_visibility(pts, 0.003, [_flat_render(1.5, PixelClass.LEAVES),
-                                                                   _flat_render(2.95, PixelClass.BRANCH)], 3.0)
-    assert seen.tolist() == [True, False, False, True] and not occluded.any()
-    seen, occluded, _ = twig_coverage.axis_visibility(pts, 0.003, [_flat_render(1.5, PixelClass.LEAVES)], 2.0)
-    assert not seen[3] and not occluded[3]
+    seen, occluded, _, _ = twig_coverage.axis_visibility(pts, 0.003, [_flat_render(1.0, PixelClass.LEAVES),
+                                                                      _flat_render(2.9, PixelClass.BRANCH)], 3.0)
+    assert seen.tolist() == [True, False, False, True, False] and not occluded.any()
+    seen, occluded, unresolved, _ = twig_coverage.axis_visibility(pts, 0.003, [_flat_render(1.0, PixelClass.LEAVES)],
+                                                                  2.0)
+    assert not seen[3] and not occluded[3] and not unresolved[3]
 
 
 @pytest.mark.slow
 def test_visibility_tells_a_twig_in_sight_from_one_no_view_pointed_at():
-    """The same two twigs: tree0_s19 is in sight of some view along most of its axis (the rest behind
+    """The same two twigs: tree0_s19 is seen by some view along much of its axis (the rest behind
     leaves), tree0_s61 in no view's image at all."""
     rows = {r["branch"]: r for r in twig_coverage.coverage(1070, {"tree0_s19": "x", "tree0_s61": "to_pregrasp"},
                                                            SESSION4_VIEWS, visibility=True)}
-    assert rows["tree0_s19"]["seen"] > 0.5 and rows["tree0_s19"]["out_of_view"] == 0.0
+    assert rows["tree0_s19"]["seen"] > 0.3 and rows["tree0_s19"]["out_of_view"] == 0.0
     assert set(rows["tree0_s19"]["in_front"]) <= {"leaves", "apple", "branch"}
     assert rows["tree0_s61"]["out_of_view"] == 1.0 and rows["tree0_s61"]["seen"] == 0.0
