@@ -15,9 +15,8 @@ With ``--visibility`` each hit segment's axis points are also looked up in every
 *seen* (some render's depth at that pixel is the branch's own), *occluded* (something nearer, by more
 than ``OCCLUSION_TOL_M``; the class of the pixel in front is counted), *unresolved* (in an image, but
 the twig did not show at its pixel), or *out of view* (behind every camera, outside every image, or
-beyond the depth limit). That tells apart the
-twigs an occlusion-aware map (space behind what a view saw counted as unknown) could have kept the arm
-from, and the twigs no view pointed at.
+beyond the depth limit). That tells apart the twigs an occlusion-aware map (space behind what a view
+saw counted as unknown) could have kept the arm from, and the twigs no view pointed at.
 """
 
 from __future__ import annotations
@@ -85,7 +84,7 @@ def axis_visibility(axis_world_m: np.ndarray, radius_m: float, renders: list,
     else *unresolved* (in some render's image, but with no depth there or only farther: the twig did
     not show at that pixel, thinner than it or against the sky). Also, over the occluded looks, the
     class of the pixel in front. A point in no render's image is none of the three."""
-    from pomona.common.frames import pose_to_matrix
+    from pomona.common import frames
     from pomona.common.messages import PixelClass
 
     n = len(axis_world_m)
@@ -97,8 +96,9 @@ def axis_visibility(axis_world_m: np.ndarray, radius_m: float, renders: list,
         frame = render.frame
         if frame.camera_pose_world is None or frame.intrinsics is None:
             raise ValueError("a render without camera pose or intrinsics cannot be used")
-        K, T = frame.intrinsics, pose_to_matrix(frame.camera_pose_world)
-        p_cam = (axis_world_m - T[:3, 3]) @ T[:3, :3]  # optical frame: z forward
+        K = frame.intrinsics
+        T_camera_world = frames.invert(frames.pose_to_matrix(frame.camera_pose_world))
+        p_cam = frames.transform_points(T_camera_world, axis_world_m)  # optical frame: z forward
         z = p_cam[:, 2]
         ok = z > 0.05
         u = np.full(n, -1)

@@ -74,6 +74,16 @@ def solve_many(solver: IkSolver, target: IkTarget, seeds: list[np.ndarray], dedu
     return [r.q for r in rs]
 
 
+def _level_side(target: IkTarget) -> tuple[np.ndarray, np.ndarray] | None:
+    """The unit approach axis z and the level direction h = world z x z (both in base_link) along
+    which tool x lies when the fingers close horizontally; None for a vertical approach."""
+    z = target.approach_base / np.linalg.norm(target.approach_base)
+    h = np.cross([0.0, 0.0, 1.0], z)
+    if np.linalg.norm(h) < 1e-3:
+        return None
+    return z, h / np.linalg.norm(h)
+
+
 def solve_horizontal_closing(solver: IkSolver, target: IkTarget, seeds: list[np.ndarray],
                              max_solutions: int = 4) -> list[np.ndarray]:
     """IK with the fingers closing horizontally (tool x level, both signs): the gripper's narrow side
@@ -81,10 +91,10 @@ def solve_horizontal_closing(solver: IkSolver, target: IkTarget, seeds: list[np.
 
     Full-pose IK from every seed, for each sign. The planner uses :func:`level_rolls` instead, which
     gets the same poses from approach-mode solutions without iterating; this stays as its reference."""
-    z = target.approach_base / np.linalg.norm(target.approach_base)
-    h = np.cross([0.0, 0.0, 1.0], z)
-    if np.linalg.norm(h) < 1e-3:
+    zh = _level_side(target)
+    if zh is None:
         return []
+    z, h = zh
     out: list[np.ndarray] = []
     for x_hint in (h, -h):
         T = frames.make_transform(frames.frame_from_z_axis(z, x_hint), target.position_base_m)
@@ -108,11 +118,10 @@ def level_rolls(solver: IkSolver, target: IkTarget, sols: list[np.ndarray], q_fr
     that put tool x on +h and on -h (h = world z x approach, in base_link); per side, the ``max_per_side``
     distinct ones fastest to reach from ``q_from`` (``timing.edge_duration_s``) are kept, +h first.
     Empty for a vertical approach."""
-    z = target.approach_base / np.linalg.norm(target.approach_base)
-    h = np.cross([0.0, 0.0, 1.0], z)
-    if np.linalg.norm(h) < 1e-3:
+    zh = _level_side(target)
+    if zh is None:
         return []
-    h = h / np.linalg.norm(h)
+    z, h = zh
     robot = solver.solver.robot
     out: list[np.ndarray] = []
     for side in (h, -h):
