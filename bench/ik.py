@@ -1,12 +1,15 @@
 """IK benchmark: solve time and success on random reachable tool_frame targets.
 
-    pomona bench ik [--n 200] [--seed 0] [--out DIR]      (or: python -m pomona.bench.ik ...)
+    pomona bench ik [--n 200] [--seed 0] [--backends compiled,python] [--out DIR]
+    (or: python -m pomona.bench.ik ...)
 
 Targets are ``Gen3Lite.fk(q)`` of ``q`` drawn uniformly within the joint limits (so every target
 is reachable, including awkward ones near the limits). Each is solved by ``common/ik.py`` in
 ``pose`` and ``approach`` modes, cold (random seeds only) and warm (seeded with the home pose, as
-the planner seeds with the current joints). A solution counts when an independent FK puts
-tool_frame within 1e-4 m and 1e-3 rad of the target.
+the planner seeds with the current joints), with each backend in turn (the compiled loop, the
+default, and the Python reference; the compile happens before timing). A solution counts when an
+independent FK puts tool_frame within 1e-4 m and 1e-3 rad of the target. ``same_solutions`` counts
+the solves whose two backends returned the same q (to 1e-6 rad).
 
 Baseline, side by side: the closed-loop IK of pinocchio's documentation (``log6`` error in the
 local frame, ``Jlog6``, damping 1e-12, step ``DT = 0.1``, stop at ``|err| < 1e-4``, at most 1000
@@ -27,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 from pomona.common import frames
-from pomona.common.ik import IkProblem, IkSolver
+from pomona.common.ik import IkBackend, IkProblem, IkSolver, warm_up
 from pomona.common.robot import TOOL_FRAME, Gen3Lite
 from tqdm import tqdm
 
@@ -79,26 +82,42 @@ def _stats(ms: list[float], ok: list[bool], seeds: list[int], iters: list[int] |
     return out
 
 
-def run(n: int, seed: int, baseline: bool = True) -> dict:
+def run(n: int, seed: int, baseline: bool = True, backends: tuple[IkBackend, ...] = ("compiled", "python")) -> dict:
     robot = Gen3Lite()
     check = Gen3Lite()
-    solver = IkSolver(robot)
     rng = np.random.default_rng(seed)
     targets = [check.fk(check.random_q(rng)) for _ in range(n)]
     home = check.named_pose("home")
     results: dict = {}
-    for mode in ("pose", "approach"):
-        for warm in (False, True):
-            ms, ok, seeds, iters = [], [], [], []
-            for k, T in enumerate(tqdm(targets, desc=f"ik {mode} {'warm' if warm else 'cold'}", leave=False)):
-                problem = IkProblem(T, mode=mode)
-                t0 = time.perf_counter()
-                res = solver.solve(problem, seeds=[home] if warm else (), rng=seed * 100003 + k)
-                ms.append((time.perf_counter() - t0) * 1e3)
-                ok.append(res.success and _ok(check, res.q, T, mode))
-                seeds.append(res.seeds_tried)
-                iters.append(res.iterations)
-            results[f"{mode}_{'warm' if warm else 'cold'}"] = _stats(ms, ok, seeds, iters)
+    compile_s = warm_up() if "compiled" in backends else 0.0
+    solutions: dict[str, list[np.ndarray]] = {}
+    for backend in backends:
+        solver = IkSolver(robot, backend=backend)
+        suffix = "" if backend == backends[0] else f"_{backend}"
+        for mode in ("pose", "approach"):
+            for warm in (False, True):
+                ms, ok, seeds, iters = [], [], [], []
+                name = f"{mode}_{'warm' if warm else 'cold'}"
+                for k, T in enumerate(tqdm(targets, desc=f"ik {backend} {name}", leave=False)):
+                    problem = IkProblem(T, mode=mode)
+                    t0 = time.perf_counter()
+                    res = solver.solve(problem, seeds=[home] if warm else (), rng=seed * 100003 + k)
+                    ms.append((time.perf_counter() - t0) * 1e3)
+                    ok.append(res.success and _ok(check, res.q, T, mode))
+                    seeds.append(res.seeds_tried)
+                    iters.append(res.iterations)
+                    solutions.setdefault(f"{backend}/{name}", []).append(res.q)
+                results[name + suffix] = _stats(ms, ok, seeds, iters)
+    if len(backends) == 2:
+        a, b = backends
+        for mode in ("pose", "approach"):
+            for start in ("cold", "warm"):
+                name = f"{mode}_{start}"
+                same = sum(float(np.max(np.abs(x - y))) <= 1e-6
+                           for x, y in zip(solutions[f"{a}/{name}"], solutions[f"{b}/{name}"], strict=True))
+                results[f"same_solutions_{name}"] = float(same)
+                results[f"median_ratio_{b}_over_{a}_{name}"] = (results[f"{name}_{b}"]["median_ms"]
+                                                                 / results[name]["median_ms"])
     if baseline:
         ms, ok, seeds = [], [], []
         brng = np.random.default_rng(seed + 1)
@@ -111,7 +130,8 @@ def run(n: int, seed: int, baseline: bool = True) -> dict:
         results["baseline_pinocchio_doc_clik_pose_cold"] = _stats(ms, ok, seeds)
         results["speedup_median_pose_cold"] = (results["baseline_pinocchio_doc_clik_pose_cold"]["median_ms"]
                                                / results["pose_cold"]["median_ms"])
-    return {"benchmark": "ik", "n_targets": n, "seed": seed, "tolerance": {"position_m": POS_TOL_M,
+    return {"benchmark": "ik", "n_targets": n, "seed": seed, "backends": list(backends),
+            "compile_or_cache_load_s": compile_s, "tolerance": {"position_m": POS_TOL_M,
             "rotation_rad": ROT_TOL_RAD}, "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
             "python": platform.python_version(), "pinocchio": pin.__version__},
             "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "results": results}
@@ -123,16 +143,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None, help="folder for ik.json")
     ap.add_argument("--no-baseline", action="store_true", help="skip the pinocchio-doc CLIK baseline")
+    ap.add_argument("--backends", default="compiled,python",
+                    help="IkSolver backends to time, comma-separated, the first one reported unsuffixed "
+                         "(default compiled,python)")
     args = ap.parse_args(argv)
     if args.n < 1:
         ap.error("--n must be >= 1")
-    report = run(args.n, args.seed, baseline=not args.no_baseline)
+    names = [b.strip() for b in args.backends.split(",") if b.strip()]
+    backends: tuple[IkBackend, ...] = tuple(b for b in ("compiled", "python") if b in names)
+    if not names or len(set(names)) != len(names) or len(backends) != len(names):
+        ap.error(f"--backends: expected distinct names from compiled, python; got {args.backends!r}")
+    backends = tuple(sorted(backends, key=names.index))
+    report = run(args.n, args.seed, baseline=not args.no_baseline, backends=backends)
     for name, r in report["results"].items():
         if isinstance(r, dict):
             print(f"{name:40s} success {r['success_rate']:6.1%}  median {r['median_ms']:7.2f} ms  "
                   f"p90 {r['p90_ms']:7.2f} ms  p99 {r['p99_ms']:7.2f} ms  seeds {r['mean_seeds']:.2f}")
+        elif name.startswith("same_solutions"):
+            print(f"{name:40s} {r:.0f} of {report['n_targets']}")
         else:
-            print(f"{name:40s} {r:.1f}x")
+            print(f"{name:40s} {r:.2f}x")
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "ik.json").write_text(json.dumps(report, indent=2))

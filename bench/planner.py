@@ -123,6 +123,7 @@ def _configs():
 
 def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, progress: bool = True,
         timeout_s: float = 5.0) -> dict:
+    from pomona.common import ik as ik_lib
     from pomona.services.planner import timing
     from pomona.services.planner.core import PlanFailure, Planner, build_problem
     from pomona.services.planner.scene import build_scene
@@ -132,6 +133,7 @@ def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, 
     from pomona.sim.world import World
     from tqdm import tqdm
 
+    ik_lib.warm_up()  # the compiled IK loop is loaded before the first query is timed
     q_start = np.array(START_JOINTS_RAD)
     per: dict[str, list[dict]] = {k: [] for k in _configs()}
     reach_ms: list[float] = []

@@ -12,23 +12,26 @@ Errors, in ``base_link`` axes: position ``p_target - p`` (m) and the rotation ve
 current orientation to the target (``log3(R_target R^T)``, rad) in ``"pose"`` mode, or the
 rotation vector of the smallest rotation taking the current z axis onto the target's in
 ``"approach"`` mode (its two components normal to z). The Jacobian is :meth:`Gen3Lite.jacobian`'s
-(LOCAL_WORLD_ALIGNED), so each iteration is one pinocchio call plus a 6x6 solve.
+(LOCAL_WORLD_ALIGNED). Each seed's run goes through :mod:`common.ik_kernel` (numba, compiled on first
+use; :func:`warm_up` does it ahead) by default; the same loop written with pinocchio calls from Python
+(``IkSolver(backend="python")``) is its reference, and the tests hold the two to each other.
 
 Build the problem (:class:`IkProblem`), then solve it (:meth:`IkSolver.solve`, optionally with an
 ``accept`` filter such as a collision check, :meth:`IkSolver.solve_all` for distinct branches, or
 :func:`solve_ik`); a failed :class:`IkResult` carries the problem, the best q found and the reason
 (:meth:`IkResult.raise_if_failed` raises :class:`IkFailedError` with both).
 
-Measured with ``pomona bench ik`` (docs/BENCHMARKS.md): median 0.6–2.6 ms per solve on the 2-core VM.
+Measured with ``pomona bench ik`` (docs/BENCHMARKS.md, IK section), both backends side by side.
 """
 
 from __future__ import annotations
 
 import copy
 import math
+import types
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -38,7 +41,7 @@ from . import frames
 from . import robot_description as rd
 from .robot import TOOL_FRAME, Gen3Lite, RobotError
 
-__all__ = ["IkError", "IkFailedError", "IkProblem", "IkResult", "IkSolver", "solve_ik"]
+__all__ = ["IkBackend", "IkError", "IkFailedError", "IkProblem", "IkResult", "IkSolver", "solve_ik", "warm_up"]
 
 IkMode = Literal["pose", "approach"]
 
@@ -169,6 +172,38 @@ class _Eval:
         self.cost = float(self.err @ self.err)
 
 
+def _kernel() -> types.ModuleType:
+    """The compiled loop's module, imported on first use (numba takes about 0.6 s to import)."""
+    from . import ik_kernel
+
+    return ik_kernel
+
+
+def warm_up() -> float:
+    """Import numba and compile (or load from its disk cache) the compiled loop now, so that the first
+    real solve does not pay for it (about 1-3 s once per process); returns the seconds it took. For
+    services to call at start-up."""
+    import time
+
+    t0 = time.perf_counter()
+    robot = Gen3Lite()
+    IkSolver(robot).solve(IkProblem(robot.fk(robot.named_pose("home")), mode="approach", max_seeds=1),
+                          seeds=[robot.named_pose("home")])
+    return time.perf_counter() - t0
+
+
+class _Outcome(NamedTuple):
+    """The end of one seed's run."""
+
+    q: np.ndarray
+    pos_err: float
+    rot_err: float
+    cost: float
+
+
+IkBackend = Literal["compiled", "python"]
+
+
 class IkSolver:
     """Reusable solver bound to one :class:`Gen3Lite` (not thread-safe: one per thread).
 
@@ -177,15 +212,24 @@ class IkSolver:
     joint change per iteration. A seed is abandoned early when a joint sits at a limit and the
     squared error has not dropped below ``stall_ratio`` times its value ``stall_window``
     iterations ago (0 disables): most failing seeds end that way.
+
+    ``backend``: ``"compiled"`` runs each seed in :func:`ik_kernel.lm_run` (numba; the same steps,
+    about 1 us per iteration), ``"python"`` in :meth:`_solve_python` (pinocchio calls from Python,
+    about 80 us per iteration): the reference the compiled loop is tested against.
     """
 
     def __init__(self, robot: Gen3Lite | None = None, *, initial_damping: float = 1e-3,
-                 max_step_rad: float = 0.6, stall_window: int = 6, stall_ratio: float = 0.8) -> None:
+                 max_step_rad: float = 0.6, stall_window: int = 6, stall_ratio: float = 0.8,
+                 backend: IkBackend = "compiled") -> None:
+        if backend not in ("compiled", "python"):
+            raise IkError(f"backend: expected 'compiled' or 'python', got {backend!r}")
         self.robot = robot if robot is not None else Gen3Lite()
         self.initial_damping = initial_damping
         self.max_step_rad = max_step_rad
         self.stall_window = stall_window
         self.stall_ratio = stall_ratio
+        self.backend: IkBackend = backend
+        self._chains: dict[int, tuple[np.ndarray, int, np.ndarray]] = {}
 
     # ---------------------------------------------------------------- error and Jacobian
     def _evaluate(self, q: np.ndarray, problem: IkProblem, fid: int) -> _Eval:
@@ -222,11 +266,28 @@ class IkSolver:
             rot_err = angle
         return _Eval(q, err, J, math.sqrt(float(e_p @ e_p)), rot_err)
 
-    def _converged(self, ev: _Eval, problem: IkProblem) -> bool:
+    def _converged(self, ev: _Eval | _Outcome, problem: IkProblem) -> bool:
         return ev.pos_err <= problem.position_tol_m and ev.rot_err <= problem.rotation_tol_rad
 
     def _solve_from(self, q0: np.ndarray, problem: IkProblem, fid: int, lo: np.ndarray, hi: np.ndarray
-                    ) -> tuple[_Eval, int]:
+                    ) -> tuple[_Outcome, int]:
+        """One seed's run: the final configuration and its errors, and the iterations taken."""
+        if self.backend == "python":
+            ev, it = self._solve_python(q0, problem, fid, lo, hi)
+            return _Outcome(ev.q, ev.pos_err, ev.rot_err, ev.cost), it
+        kernel = _kernel()
+        chain = self._chains.get(fid)
+        if chain is None:
+            chain = self._chains[fid] = kernel.chain_for_frame(self.robot.model, fid)
+        q = np.empty(6)
+        pos, rot, cost, it = kernel.lm_run(
+            np.asarray(q0, dtype=np.float64), lo, hi, problem.T_base_target, problem.mode == "approach",
+            problem.position_tol_m, problem.rotation_tol_rad, problem.max_iterations, chain[0], chain[1], chain[2],
+            self.initial_damping, self.max_step_rad, self.stall_window, self.stall_ratio, q)
+        return _Outcome(q, pos, rot, cost), it
+
+    def _solve_python(self, q0: np.ndarray, problem: IkProblem, fid: int, lo: np.ndarray, hi: np.ndarray
+                      ) -> tuple[_Eval, int]:
         ev = self._evaluate(np.minimum(np.maximum(q0, lo), hi), problem, fid)
         lam = self.initial_damping
         eye = np.eye(ev.err.shape[0])
@@ -288,7 +349,7 @@ class IkSolver:
         return IkResult(False, q, ev.pos_err, ev.rot_err, 0, 0, problem, "out_of_reach")
 
     def _runs(self, problem: IkProblem, fid: int, given: list[np.ndarray], lo: np.ndarray, hi: np.ndarray,
-              rng: np.random.Generator | int | None) -> Iterator[tuple[_Eval, int]]:
+              rng: np.random.Generator | int | None) -> Iterator[tuple[_Outcome, int]]:
         """(final evaluation, iterations) for each seed in turn: the given ones, then random ones."""
         gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
         for k in range(max(problem.max_seeds, len(given))):
@@ -309,8 +370,8 @@ class IkSolver:
         early = self._out_of_reach(problem, fid, given, lo, hi)
         if early is not None:
             return early
-        best: _Eval | None = None
-        rejected: _Eval | None = None
+        best: _Outcome | None = None
+        rejected: _Outcome | None = None
         total_it = tried = 0
         for tried, (ev, it) in enumerate(self._runs(problem, fid, given, lo, hi, rng), start=1):
             total_it += it
