@@ -21,6 +21,7 @@ import pinocchio as pin
 from pomona.common import robot as robot_lib
 from pomona.common import robot_description as rd
 from pomona.services.planner import robot_model as rm
+from pomona.services.planner.certify import Certifier
 from pomona.services.planner.scene import PlanningScene
 
 LOWER = rd.lower_limits_rad()
@@ -39,6 +40,8 @@ class CheckerConfig:
     # hard voxels of this size (m) instead of the scene's resolution_m (None): finer voxels reach less
     # far beyond the points they stand for (the dense re-check of approach and retreat lines)
     voxel_m: float | None = None
+    # configurations that certify.Certifier proves free skip coal (the verdicts are the same)
+    certify: bool = True
 
     @property
     def step_m(self) -> float:
@@ -120,6 +123,10 @@ class CollisionChecker:
         for a, b in env_pairs + self_pairs:
             gm.addCollisionPair(pin.CollisionPair(a, b))
         self.geom_model = gm
+        kind_of = {"hard_voxels": 1, "apples": 2, "static_cell": 4}
+        self.certifier = (Certifier(scene, self.model, gm, env_pairs, self_pairs,
+                                    {eid: kind_of[gm.geometryObjects[eid].name] for eid, _ in env_ids})
+                          if self.config.certify else None)
         self.n_env_pairs = len(env_pairs)
         self._set_margins()
         self.n_checks = 0
@@ -170,10 +177,20 @@ class CollisionChecker:
         if not self.within_limits(q):
             return True
         t0 = time.perf_counter()
-        hit = bool(pin.computeCollisions(self.model, self.data, self.geom_model, self.geom_data,
-                                         np.asarray(q, dtype=np.float64), True))
+        q = np.asarray(q, dtype=np.float64)
+        if self.certifier is not None and self.certifier.free(q, self.config.pad_m, self.config.self_pad_m)[0]:
+            self.check_time_s += time.perf_counter() - t0
+            return False
+        hit = bool(pin.computeCollisions(self.model, self.data, self.geom_model, self.geom_data, q, True))
         self.check_time_s += time.perf_counter() - t0
         return hit
+
+    def _uncertified(self, qs: np.ndarray, env_margin_m: float) -> np.ndarray:
+        """Indices of the configurations of ``qs`` (n, 6) that the certifier cannot prove free (all of
+        them without one)."""
+        if self.certifier is None:
+            return np.arange(len(qs))
+        return np.nonzero(~self.certifier.free(qs, env_margin_m, self.config.self_pad_m))[0]
 
     def colliding_pairs(self, q: np.ndarray) -> list[tuple[str, str]]:
         """Names of colliding pairs at ``q`` (diagnostics)."""
@@ -193,10 +210,11 @@ class CollisionChecker:
             return False
         pool = self.coarse_pool if coarse else self.pool
         t0 = time.perf_counter()
-        res = pin.computeCollisionsInParallel(1, pool, np.asfortranarray(qs.T), True, True)
+        rest = qs[self._uncertified(qs, self.config.coarse_pad_m if coarse else self.config.pad_m)]
+        res = pin.computeCollisionsInParallel(1, pool, np.asfortranarray(rest.T), True, True) if len(rest) else []
         self.check_time_s += time.perf_counter() - t0
         # with stop-at-first-in-batch the configurations after a hit are not checked
-        self.n_checks += (int(np.argmax(res)) + 1 if np.any(res) else qs.shape[0]) - qs.shape[0]
+        self.n_checks += (int(np.argmax(res)) + 1 if np.any(res) else len(rest)) - len(rest)
         return not bool(np.any(res))
 
     # ---------------------------------------------------------------- edges and paths
@@ -242,8 +260,11 @@ class CollisionChecker:
         qc, uc = self.param_samples(path, cfg.coarse_step_m)
         self.n_checks += len(qc)
         t0 = time.perf_counter()
-        hit_c = np.asarray(pin.computeCollisionsInParallel(1, self.coarse_pool, np.asfortranarray(qc.T), True, False),
-                           dtype=bool)
+        hit_c = np.zeros(len(qc), dtype=bool)
+        rest = self._uncertified(qc, cfg.coarse_pad_m)
+        if len(rest):
+            hit_c[rest] = np.asarray(pin.computeCollisionsInParallel(1, self.coarse_pool, np.asfortranarray(qc[rest].T),
+                                                                     True, False), dtype=bool)
         self.check_time_s += time.perf_counter() - t0
         if not hit_c.any():
             return True
