@@ -651,10 +651,14 @@ class Planner:
 def _first_free(path: np.ndarray, *checkers: CollisionChecker | Callable[[], CollisionChecker]
                 ) -> CollisionChecker | None:
     """The first checker that finds ``path`` free (None if none does); a callable stands for a checker
-    that is made (by calling it) only when the ones before it said no."""
+    that is made (by calling it) only when the ones before it said no.
+
+    ``path[0]`` is checked alone first: a path whose first configuration collides is not free (it is one
+    of the path's samples), and the callers pass approach lines apple end first, where nearly every refused
+    line collides (259 of 268 on seeds 1000 and 1003): one configuration instead of all the samples."""
     for c in checkers:
         chk = c if isinstance(c, CollisionChecker) else c()
-        if chk.path_free(path):
+        if not chk.in_collision(path[0]) and chk.path_free(path):
             return chk
     return None
 
