@@ -123,7 +123,6 @@ def _configs():
 
 def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, progress: bool = True,
         timeout_s: float = 5.0) -> dict:
-    from pomona.common import ik as ik_lib
     from pomona.services.planner import timing
     from pomona.services.planner.core import PlanFailure, Planner, build_problem
     from pomona.services.planner.scene import build_scene
@@ -133,8 +132,8 @@ def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, 
     from pomona.sim.world import World
     from tqdm import tqdm
 
-    ik_lib.warm_up()  # the compiled IK loop is loaded before the first query is timed
     q_start = np.array(START_JOINTS_RAD)
+    warm = False
     per: dict[str, list[dict]] = {k: [] for k in _configs()}
     reach_ms: list[float] = []
     scene_ms = []
@@ -157,6 +156,8 @@ def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, 
         ids = [a.apple_id for a in sc.apples][: max_apples or None]
         for name, cfg in _configs().items():
             planner = Planner(pscene, cfg)
+            if not warm:  # the compiled loops (IK, certificate) are loaded before the first query is timed
+                warm = planner.warm_up() >= 0.0
             prepare_ms.setdefault(name, []).append(planner.prepare())
             for aid in ids:
                 rec = {"seed": seed, "apple_id": aid, "reachable": bool(reach.get(aid, True)),
@@ -251,8 +252,9 @@ def summarise(recs: list[dict]) -> dict:
 
 
 def checker_microbench(seed: int, n: int = 3000) -> dict:
-    """Collision checks per second on one scene: coal one call per configuration, coal batched (one call
-    for all, as an edge check does), and the independent python-fcl/KD-tree validator, on the same
+    """Collision checks per second on one scene: the checker one call per configuration (the certificate,
+    then coal where it cannot certify), coal batched (one call for all, as an edge check does, without the
+    certificate), the certificate alone, and the independent python-fcl/KD-tree validator, on the same
     random configurations (uniform in the joint limits, about half of them colliding)."""
     from pomona.common import robot_description as rd
     from pomona.services.planner.core import Planner
@@ -276,10 +278,19 @@ def checker_microbench(seed: int, n: int = 3000) -> dict:
     t3 = time.perf_counter()
     val.hits(qs[: n // 3])  # batched FK + KD-tree + fcl on bounding-box overlaps
     t4 = time.perf_counter()
-    return {"seed": seed, "configs": n, "colliding_fraction": float(np.mean(single)),
-            "coal_single_per_s": n / (t1 - t0), "coal_batched_per_s": n / (t2 - t1),
-            "batch_agrees_with_single": bool(np.array_equal(np.asarray(batch, bool), np.asarray(single, bool))),
-            "validator_per_s": (n // 3) / (t4 - t3), "hard_voxels": ps.n_hard_voxels}
+    out = {"seed": seed, "configs": n, "colliding_fraction": float(np.mean(single)),
+           "checker_single_per_s": n / (t1 - t0), "coal_batched_per_s": n / (t2 - t1),
+           "batch_agrees_with_single": bool(np.array_equal(np.asarray(batch, bool), np.asarray(single, bool))),
+           "validator_per_s": (n // 3) / (t4 - t3), "hard_voxels": ps.n_hard_voxels}
+    if chk.certifier is not None:  # the free-space certificate alone, on the same configurations
+        cfg = chk.config
+        t5 = time.perf_counter()
+        cert = chk.certifier.free(qs, cfg.pad_m, cfg.self_pad_m)
+        t6 = time.perf_counter()
+        out.update(certificate_per_s=n / (t6 - t5), certified_fraction=float(np.mean(cert)),
+                   certified_of_free=float(np.sum(cert) / max(1, n - int(np.sum(single)))),
+                   certified_but_colliding=int(np.sum(cert & np.asarray(single, bool))))
+    return out
 
 
 def plot(raw: dict, path: Path) -> None:

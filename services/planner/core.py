@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pomona.common import frames
+from pomona.common import ik as ik_lib
 from pomona.common import robot_description as rd
 from pomona.common.messages import JointTrajectory, PlanError, PlanRequest
 from pomona.services.planner import timing
@@ -140,6 +141,17 @@ class Planner:
         self._checkers: dict[tuple[int | None, float, bool, float | None, float | None], CollisionChecker] = {}
         self._validators: dict[tuple[int | None, float, tuple[int, ...]], TrajectoryValidator] = {}
         self._relaxed: dict[tuple[int | None, float], CollisionChecker] = {}
+
+    def warm_up(self) -> float:
+        """Load (or compile) the compiled loops now: the IK's and the free-space certificate's, so that
+        the first plan request does not pay for them (seconds, once per process); returns the seconds."""
+        t0 = time.perf_counter()
+        ik_lib.warm_up()
+        home = np.array(rd.NAMED_POSES["home"])
+        chk = self.checker(None)
+        chk.in_collision(home)
+        chk.path_free(np.stack([home, home + 0.01]))
+        return time.perf_counter() - t0
 
     def cluster_mates(self, apple_id: int) -> tuple[int, ...]:
         """Apples whose surface is within ``cluster_gap_m`` of this one's (touching clusters)."""

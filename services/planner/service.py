@@ -29,7 +29,6 @@ import time
 from dataclasses import replace
 
 import numpy as np
-from pomona.common import ik as ik_lib
 from pomona.common.codec import MessageError
 from pomona.common.keys import KeySpace
 from pomona.common.messages import (
@@ -81,9 +80,9 @@ class PlannerService:
         self._dirty = threading.Event()
         self._builds = 0  # scenes built so far (a waiter can tell a newer one)
         self._stop = threading.Event()
-        # the IK's compiled loop is loaded (or compiled) now, not in the first plan request's time
-        log.info("IK loop ready in %.2f s", ik_lib.warm_up())
         self.planner = Planner(build_scene(scene_config, [], None), planner_config)
+        # the compiled loops (IK, free-space certificate) are loaded now, not in the first plan request's time
+        log.info("compiled loops ready in %.2f s", self.planner.warm_up())
         self._plan_lock = threading.Lock()
         self._scene_pub = LatchedPublisher(session, ks.planner_scene, PlanningSceneSummary)  # late joiners too
         self._traj_pub = TypedPublisher(session, ks.planner_trajectory, JointTrajectory)
