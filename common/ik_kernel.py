@@ -23,7 +23,7 @@ import numba
 import numpy as np
 import pinocchio as pin
 
-__all__ = ["chain_for_frame", "fk_and_jacobian", "lm_run", "log3"]
+__all__ = ["chain_for_frame", "fk_and_jacobian", "joint_frames", "lm_run", "log3"]
 
 def chain_for_frame(model: pin.Model, frame_id: int) -> tuple[np.ndarray, int, np.ndarray]:
     """(M_joint (nq, 4, 4), n_used, M_frame (4, 4)) for ``frame_id`` of a serial pinocchio model whose
@@ -40,44 +40,48 @@ def chain_for_frame(model: pin.Model, frame_id: int) -> tuple[np.ndarray, int, n
 
 
 @numba.njit(cache=True)
+def joint_frames(q, M_joint, n_used, T_out):
+    """T_out[0] <- identity (base), T_out[i] <- the pose of joint i's frame (i = 1..n_used):
+    T_out[i] = T_out[i - 1] @ M_joint[i - 1] @ Rz(q[i - 1])."""
+    A = np.empty((4, 4))
+    for r in range(4):
+        for c in range(4):
+            T_out[0, r, c] = 1.0 if r == c else 0.0
+    for i in range(n_used):
+        cq, sq = math.cos(q[i]), math.sin(q[i])
+        for r in range(4):
+            for k in range(4):
+                acc = 0.0
+                for m in range(4):
+                    acc += T_out[i, r, m] * M_joint[i, m, k]
+                A[r, k] = acc
+        for r in range(4):
+            a0, a1 = A[r, 0], A[r, 1]
+            T_out[i + 1, r, 0] = a0 * cq + a1 * sq
+            T_out[i + 1, r, 1] = -a0 * sq + a1 * cq
+            T_out[i + 1, r, 2] = A[r, 2]
+            T_out[i + 1, r, 3] = A[r, 3]
+
+
+@numba.njit(cache=True)
 def fk_and_jacobian(q, M_joint, n_used, M_frame, T_out, J_out):
     """T_out (4, 4) <- the frame's pose; J_out (6, nq) <- its Jacobian [v; omega] with v the velocity of
     the frame's origin and omega its angular velocity, both in base axes (pinocchio LOCAL_WORLD_ALIGNED);
     the columns of joints after ``n_used`` are zero."""
     nq = q.shape[0]
-    T = np.eye(4)
-    origins = np.zeros((nq, 3))
-    axes = np.zeros((nq, 3))
-    A = np.empty((4, 4))
-    for i in range(n_used):
-        c, s = math.cos(q[i]), math.sin(q[i])
-        # A = T @ M_joint[i] @ Rz(q_i)
-        for r in range(4):
-            for k in range(4):
-                acc = 0.0
-                for m in range(4):
-                    acc += T[r, m] * M_joint[i, m, k]
-                A[r, k] = acc
-        for r in range(4):
-            a0, a1 = A[r, 0], A[r, 1]
-            T[r, 0] = a0 * c + a1 * s
-            T[r, 1] = -a0 * s + a1 * c
-            T[r, 2] = A[r, 2]
-            T[r, 3] = A[r, 3]
-        for r in range(3):
-            origins[i, r] = T[r, 3]
-            axes[i, r] = T[r, 2]
+    Tj = np.empty((nq + 1, 4, 4))
+    joint_frames(q, M_joint, n_used, Tj)
     for r in range(4):
         for k in range(4):
             acc = 0.0
             for m in range(4):
-                acc += T[r, m] * M_frame[m, k]
+                acc += Tj[n_used, r, m] * M_frame[m, k]
             T_out[r, k] = acc
     px, py, pz = T_out[0, 3], T_out[1, 3], T_out[2, 3]
     for i in range(nq):
-        if i < n_used:
-            zx, zy, zz = axes[i, 0], axes[i, 1], axes[i, 2]
-            dx, dy, dz = px - origins[i, 0], py - origins[i, 1], pz - origins[i, 2]
+        if i < n_used:  # joint i + 1 turns about its frame's z axis, through its origin
+            zx, zy, zz = Tj[i + 1, 0, 2], Tj[i + 1, 1, 2], Tj[i + 1, 2, 2]
+            dx, dy, dz = px - Tj[i + 1, 0, 3], py - Tj[i + 1, 1, 3], pz - Tj[i + 1, 2, 3]
             J_out[0, i] = zy * dz - zz * dy
             J_out[1, i] = zz * dx - zx * dz
             J_out[2, i] = zx * dy - zy * dx

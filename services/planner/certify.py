@@ -2,9 +2,9 @@
 free, so that coal runs only on the ones it cannot certify. The checker's verdicts do not change.
 
 The robot is covered by spheres (each capsule by spheres along its axis, each box by the spheres around
-a grid of sub-boxes; both covers contain the shape), posed by the same forward kinematics as the IK's
-compiled loop. A configuration is certified free when every sphere keeps more than the pair's margin
-(``security_margin``) from a lower bound on the distance to:
+a grid of sub-boxes; both covers contain the shape), posed by the IK's compiled forward kinematics
+(``ik_kernel.joint_frames``). A configuration is certified free when every sphere keeps more than the
+pair's margin (``security_margin``) from a lower bound on the distance to:
 
 * the scene's hard voxel boxes and, on the same lattice, the voxels meeting every apple and petiole (not
   only those the checker keeps) grown by a diagonal of the apple voxels that the checker's apple octree
@@ -25,6 +25,7 @@ import math
 import numba
 import numpy as np
 import pinocchio as pin
+from pomona.common.ik_kernel import joint_frames
 from pomona.services.planner.scene import PlanningScene
 
 __all__ = ["Certifier", "OccupancyPyramid", "robot_spheres"]
@@ -274,27 +275,9 @@ def _certify(qs, M_joint, joint, centre, radius, shape_range, shape_joint, shape
     world = np.empty((ns, 3))
     posed = np.zeros(ns, dtype=np.bool_)  # a sphere's world centre is computed when first needed
     shape_world = np.empty((nshape, 3))
-    A = np.empty((4, 4))
     stack = np.empty((64 * (shapes.shape[0] + 1) + 64, 4), dtype=np.int64)
     for s in range(n):
-        # joint frames: T_joint[0] = base, T_joint[i] = joint i's frame
-        for r in range(4):
-            for c in range(4):
-                T_joint[0, r, c] = 1.0 if r == c else 0.0
-        for i in range(nq):
-            cq, sq = math.cos(qs[s, i]), math.sin(qs[s, i])
-            for r in range(4):
-                for c in range(4):
-                    acc = 0.0
-                    for m in range(4):
-                        acc += T_joint[i, r, m] * M_joint[i, m, c]
-                    A[r, c] = acc
-            for r in range(4):
-                a0, a1 = A[r, 0], A[r, 1]
-                T_joint[i + 1, r, 0] = a0 * cq + a1 * sq
-                T_joint[i + 1, r, 1] = -a0 * sq + a1 * cq
-                T_joint[i + 1, r, 2] = A[r, 2]
-                T_joint[i + 1, r, 3] = A[r, 3]
+        joint_frames(qs[s], M_joint, nq, T_joint)  # T_joint[0]: base, T_joint[i]: joint i's frame
         posed[:] = False
         ok = True
         for h in range(nshape):  # each shape against the obstacles: its sphere, else its cover
