@@ -34,8 +34,8 @@ SQRT3 = math.sqrt(3.0)
 
 
 class OccupancyPyramid:
-    """Occupied voxel boxes (``resolution_m``, on the lattice aligned at the origin) and their coarser
-    levels (each cell of level k+1 is occupied when one of its 2x2x2 children is), for the distance test
+    """Occupied voxel boxes (``resolution_m``, on the lattice aligned at the origin; given by their
+    integer keys floor(centre / resolution), repeats allowed) and their coarser levels (each cell of level k+1 is occupied when one of its 2x2x2 children is), for the distance test
     of :func:`_ball_clear`: is any occupied voxel box within a distance of a point."""
 
     def __init__(self, voxel_keys: np.ndarray, resolution_m: float) -> None:
@@ -52,7 +52,10 @@ class OccupancyPyramid:
             a = levels[-1]
             pad = [(0, d % 2) for d in a.shape]
             a = np.pad(a, pad)
-            levels.append(a.reshape(a.shape[0] // 2, 2, a.shape[1] // 2, 2, a.shape[2] // 2, 2).max(axis=(1, 3, 5)))
+            up = a[0::2, 0::2, 0::2].copy()  # the OR of the 8 children (faster than a max over axes)
+            for di, dj, dk in ((0, 0, 1), (0, 1, 0), (0, 1, 1), (1, 0, 0), (1, 0, 1), (1, 1, 0), (1, 1, 1)):
+                up |= a[di::2, dj::2, dk::2]
+            levels.append(up)
         self.origin = k_lo * self.resolution_m  # the corner of level-0 cell (0, 0, 0)
         self.shapes = np.array([lv.shape for lv in levels], dtype=np.int64)
         self.offsets = np.concatenate([[0], np.cumsum([lv.size for lv in levels])]).astype(np.int64)
@@ -81,7 +84,7 @@ class OccupancyPyramid:
                 t = np.clip((c - p0) @ v / vv, 0.0, 1.0) if vv > 0 else np.zeros(len(c))
                 d = np.linalg.norm(c - (p0 + t[:, None] * v), axis=1)
                 keys.append(g[d <= r + res * SQRT3 / 2])
-        return cls(np.unique(np.concatenate(keys), axis=0), res)
+        return cls(np.concatenate(keys), res)  # repeated keys are harmless
 
 
 def _sphere_cover_capsule(radius: float, half_length: float) -> tuple[np.ndarray, np.ndarray]:
