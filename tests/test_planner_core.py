@@ -197,6 +197,19 @@ def test_timing_respects_limits(kind):
     assert traj.joint_names == list(ARM_JOINT_NAMES)
 
 
+def test_a_declared_acceleration_over_the_limit_is_caught_where_finite_differences_pass():
+    """The arm refuses a trajectory on its declared accelerations (harvest, seed 1066): so does the check."""
+    _, traj = _timed_random_path("toppra", 4)
+    assert timing.check_limits(traj, 0.8) == []
+    v, a = timing.limits(0.8)
+    bad = dataclasses.replace(traj, accelerations_rad_s2=traj.accelerations_rad_s2.copy())
+    bad.accelerations_rad_s2[len(bad.times_s) // 2, 2] = 1.5 * a[2]
+    assert any("declared acceleration" in p for p in timing.check_limits(bad, 0.8))
+    bad = dataclasses.replace(traj, velocities_rad_s=traj.velocities_rad_s.copy())
+    bad.velocities_rad_s[len(bad.times_s) // 2, 1] = 1.1 * v[1]
+    assert any("declared velocity" in p for p in timing.check_limits(bad, 0.8))
+
+
 @pytest.mark.parametrize("kind", ["linear", "toppra"])
 def test_reversed_timing_plays_the_same_motion_backwards_within_the_limits(kind):
     path, fwd = _timed_random_path(kind, 5, "approach")

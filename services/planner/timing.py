@@ -105,7 +105,7 @@ def time_toppra(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 
 
     TOPP-RA enforces the limits at its grid points only; between them the spline's curvature can
     exceed them slightly, so the limits are tightened by ``margins`` in turn until the sampled
-    trajectory passes :func:`check_limits` (finite differences at ``dt_s``)."""
+    trajectory passes :func:`check_limits` (declared values, and finite differences at ``dt_s``)."""
     for m in margins:
         traj = _toppra_once(path, speed_scale, label, dt_s, gridpoints, m)
         if traj is not None and not check_limits(traj, speed_scale):
@@ -150,9 +150,16 @@ def time_reversed(traj: JointTrajectory, label: str) -> JointTrajectory:
 
 
 def check_limits(traj: JointTrajectory, speed_scale: float, tol: float = 1e-6) -> list[str]:
-    """Numerical check (finite differences of the positions) against the scaled limits."""
+    """The scaled limits against the declared velocities and accelerations (what the arm service checks
+    too: a TOPP-RA spline once declared 1.5x the scaled acceleration limit of joint_3 between samples
+    whose finite differences passed, and the arm refused it) and against the finite differences of the
+    positions."""
     v, a = limits(speed_scale)
     problems = []
+    if np.any(np.abs(traj.velocities_rad_s) > v * (1 + 1e-3) + tol):
+        problems.append(f"declared velocity {np.max(np.abs(traj.velocities_rad_s) / v):.3f} x limit")
+    if np.any(np.abs(traj.accelerations_rad_s2) > a * 1.05 + tol):
+        problems.append(f"declared acceleration {np.max(np.abs(traj.accelerations_rad_s2) / a):.3f} x limit")
     dt = np.diff(traj.times_s)
     vel = np.diff(traj.positions_rad, axis=0) / dt[:, None]
     if np.any(np.abs(vel) > v * (1 + 1e-3) + tol):
