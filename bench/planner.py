@@ -157,7 +157,8 @@ def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, 
         for name, cfg in _configs().items():
             planner = Planner(pscene, cfg)
             if not warm:  # the compiled loops (IK, certificate) are loaded before the first query is timed
-                warm = planner.warm_up() >= 0.0
+                planner.warm_up()
+                warm = True
             prepare_ms.setdefault(name, []).append(planner.prepare())
             for aid in ids:
                 rec = {"seed": seed, "apple_id": aid, "reachable": bool(reach.get(aid, True)),

@@ -214,7 +214,7 @@ class IkSolver:
     iterations ago (0 disables): most failing seeds end that way.
 
     ``backend``: ``"compiled"`` runs each seed in :func:`ik_kernel.lm_run` (numba; the same steps,
-    about 1 us per iteration), ``"python"`` in :meth:`_solve_python` (pinocchio calls from Python,
+    about 3 us per iteration), ``"python"`` in :meth:`_solve_python` (pinocchio calls from Python,
     about 80 us per iteration): the reference the compiled loop is tested against.
     """
 

@@ -4,8 +4,8 @@ forward kinematics and the frame Jacobian of a chain of revolute-z joints writte
 It is the same algorithm as ``IkSolver._solve_from`` step for step (damping schedule, joints pinned at a
 limit, step clamp, stall rule, the error of each mode), so the two agree to rounding; ``tests/test_ik_kernel.py``
 checks the kinematics against pinocchio and a finite difference, and whole runs against the Python loop.
-That loop stays as the reference (``IkSolver(backend="python")``). Here an iteration costs about a
-microsecond instead of about 80 (``pomona bench ik``).
+That loop stays as the reference (``IkSolver(backend="python")``). Here an iteration costs about 3 us
+instead of about 80 (``pomona bench ik``, docs/BENCHMARKS.md).
 
 A chain is what :func:`chain_for_frame` returns: ``M_joint`` (n, 4, 4), the placement of each joint in
 its parent joint's frame at q = 0 (joint i turns about its own z axis), the number ``n_used`` of joints
@@ -23,20 +23,24 @@ import numba
 import numpy as np
 import pinocchio as pin
 
-__all__ = ["chain_for_frame", "fk_and_jacobian", "joint_frames", "lm_run", "log3"]
+__all__ = ["chain_for_frame", "fk_and_jacobian", "joint_frames", "joint_placements", "lm_run", "log3"]
 
-def chain_for_frame(model: pin.Model, frame_id: int) -> tuple[np.ndarray, int, np.ndarray]:
-    """(M_joint (nq, 4, 4), n_used, M_frame (4, 4)) for ``frame_id`` of a serial pinocchio model whose
-    joints 1..nq are revolute about z (``JointModelRZ``); raises ValueError for any other model."""
-    nq = model.nq
-    M = np.zeros((nq, 4, 4))
+def joint_placements(model: pin.Model) -> np.ndarray:
+    """M_joint (nq, 4, 4): each joint's placement in its parent joint's frame, for a serial pinocchio model
+    whose joints 1..nq are revolute about z (``JointModelRZ``); raises ValueError for any other model."""
+    M = np.zeros((model.nq, 4, 4))
     for i in range(1, model.njoints):
         if model.joints[i].shortname() != "JointModelRZ" or model.parents[i] != i - 1:
-            raise ValueError(f"chain_for_frame: expected a serial chain of revolute-z joints, joint {i} "
+            raise ValueError(f"joint_placements: expected a serial chain of revolute-z joints, joint {i} "
                              f"({model.names[i]}) is {model.joints[i].shortname()} under {model.parents[i]}")
         M[i - 1] = model.jointPlacements[i].homogeneous
+    return M
+
+
+def chain_for_frame(model: pin.Model, frame_id: int) -> tuple[np.ndarray, int, np.ndarray]:
+    """(M_joint (nq, 4, 4) of :func:`joint_placements`, n_used, M_frame (4, 4)) for ``frame_id``."""
     f = model.frames[frame_id]
-    return M, int(f.parentJoint), np.ascontiguousarray(f.placement.homogeneous)
+    return joint_placements(model), int(f.parentJoint), np.ascontiguousarray(f.placement.homogeneous)
 
 
 @numba.njit(cache=True)

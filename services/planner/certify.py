@@ -25,7 +25,7 @@ import math
 import numba
 import numpy as np
 import pinocchio as pin
-from pomona.common.ik_kernel import joint_frames
+from pomona.common.ik_kernel import joint_frames, joint_placements
 from pomona.services.planner.scene import PlanningScene
 
 __all__ = ["Certifier", "OccupancyPyramid", "robot_spheres"]
@@ -156,7 +156,7 @@ class Certifier:
         self.pyramid: OccupancyPyramid = cache["pyramid"]
         self.boxes = cache["boxes"]
         robot_ids = sorted({a for a, _ in env_pairs} | {x for p in self_pairs for x in p})
-        self.joint, self.centre, self.radius, owner = robot_spheres(geom_model, robot_ids)
+        joint, self.centre, self.radius, owner = robot_spheres(geom_model, robot_ids)
         # per shape: its spheres' index range, a sphere around them (centred on their mean), its joint, and
         # which obstacle sets it meets
         n = len(robot_ids)
@@ -172,20 +172,17 @@ class Certifier:
             c = self.centre[ii].mean(axis=0)
             self.shape_centre[k] = c
             self.shape_radius[k] = float(np.max(np.linalg.norm(self.centre[ii] - c, axis=1) + self.radius[ii]))
-            self.shape_joint[k] = self.joint[ii[0]]
+            self.shape_joint[k] = joint[ii[0]]  # every sphere of a shape is on its joint
         for a, e in env_pairs:
             self.shape_kinds[index[a]] |= env_kind[e]
         self.shape_pairs = np.array([(index[a], index[b]) for a, b in self_pairs], dtype=np.int64).reshape(-1, 2)
-        M = np.zeros((model.nq, 4, 4))
-        for i in range(1, model.njoints):
-            M[i - 1] = model.jointPlacements[i].homogeneous
-        self.M_joint = M
+        self.M_joint = joint_placements(model)
 
     def free(self, qs: np.ndarray, env_margin_m: float, self_margin_m: float) -> np.ndarray:
         """(n,) bool: True where configuration ``qs[i]`` is certainly free at these margins."""
         qs = np.ascontiguousarray(np.atleast_2d(qs), dtype=np.float64)
         p = self.pyramid
-        return _certify(qs, self.M_joint, self.joint, self.centre, self.radius, self.shape_range, self.shape_joint,
+        return _certify(qs, self.M_joint, self.centre, self.radius, self.shape_range, self.shape_joint,
                         self.shape_centre, self.shape_radius, self.shape_kinds, self.shape_pairs, p.cells, p.offsets,
                         p.shapes, p.origin, p.resolution_m, self.boxes, env_margin_m, self_margin_m)
 
@@ -269,7 +266,7 @@ def _env_clear(p, need, kinds, cells, offsets, shapes, origin, res, boxes, stack
 
 
 @numba.njit(cache=True)
-def _certify(qs, M_joint, joint, centre, radius, shape_range, shape_joint, shape_centre, shape_radius, shape_kinds,
+def _certify(qs, M_joint, centre, radius, shape_range, shape_joint, shape_centre, shape_radius, shape_kinds,
              shape_pairs, cells, offsets, shapes, origin, res, boxes, env_margin, self_margin):
     n, nq = qs.shape
     ns, nshape = radius.shape[0], shape_radius.shape[0]
@@ -289,7 +286,7 @@ def _certify(qs, M_joint, joint, centre, radius, shape_range, shape_joint, shape
                           origin, res, boxes, stack):
                 continue
             for k in range(shape_range[h, 0], shape_range[h, 1]):
-                _pose(T_joint, joint[k], centre[k], world[k])
+                _pose(T_joint, shape_joint[h], centre[k], world[k])
                 posed[k] = True
                 if not _env_clear(world[k], radius[k] + env_margin, shape_kinds[h], cells, offsets, shapes, origin,
                                   res, boxes, stack):
@@ -307,11 +304,11 @@ def _certify(qs, M_joint, joint, centre, radius, shape_range, shape_joint, shape
                     continue
                 for a in range(shape_range[ha, 0], shape_range[ha, 1]):
                     if not posed[a]:
-                        _pose(T_joint, joint[a], centre[a], world[a])
+                        _pose(T_joint, shape_joint[ha], centre[a], world[a])
                         posed[a] = True
                     for b in range(shape_range[hb, 0], shape_range[hb, 1]):
                         if not posed[b]:
-                            _pose(T_joint, joint[b], centre[b], world[b])
+                            _pose(T_joint, shape_joint[hb], centre[b], world[b])
                             posed[b] = True
                         dx, dy, dz = world[a, 0] - world[b, 0], world[a, 1] - world[b, 1], world[a, 2] - world[b, 2]
                         if math.sqrt(dx * dx + dy * dy + dz * dz) - radius[a] - radius[b] <= self_margin:
