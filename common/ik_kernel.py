@@ -23,7 +23,8 @@ import numba
 import numpy as np
 import pinocchio as pin
 
-__all__ = ["chain_for_frame", "fk_and_jacobian", "joint_frames", "joint_placements", "lm_run", "log3"]
+__all__ = ["chain_for_frame", "fk_and_jacobian", "frame_positions", "joint_frames", "joint_placements", "lm_run",
+           "log3"]
 
 def joint_placements(model: pin.Model) -> np.ndarray:
     """M_joint (nq, 4, 4): each joint's placement in its parent joint's frame, for a serial pinocchio model
@@ -65,6 +66,20 @@ def joint_frames(q, M_joint, n_used, T_out):
             T_out[i + 1, r, 1] = -a0 * sq + a1 * cq
             T_out[i + 1, r, 2] = A[r, 2]
             T_out[i + 1, r, 3] = A[r, 3]
+
+
+@numba.njit(cache=True)
+def frame_positions(qs, M_joint, n_used, frame_joint, frame_offset, out):
+    """out[s, f] <- the base-frame position of frame f at configuration qs[s]: the point
+    ``frame_offset[f]`` (3,) of joint ``frame_joint[f]``'s frame (0 = base), posed by :func:`joint_frames`."""
+    T = np.empty((n_used + 1, 4, 4))
+    for s in range(qs.shape[0]):
+        joint_frames(qs[s], M_joint, n_used, T)
+        for f in range(frame_joint.shape[0]):
+            j = frame_joint[f]
+            for r in range(3):
+                out[s, f, r] = (T[j, r, 0] * frame_offset[f, 0] + T[j, r, 1] * frame_offset[f, 1]
+                                + T[j, r, 2] * frame_offset[f, 2] + T[j, r, 3])
 
 
 @numba.njit(cache=True)

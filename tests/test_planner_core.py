@@ -15,7 +15,12 @@ from pomona.common.messages import ARM_JOINT_NAMES, PlanError, PlanRequest
 from pomona.services.planner import robot_model, timing
 from pomona.services.planner.core import PlanFailure, Planner, PlannerConfig, build_problem
 from pomona.services.planner.scene import build_scene, voxelize
-from pomona.services.planner.validator import TrajectoryValidator, aabb_overlaps, link_poses
+from pomona.services.planner.validator import (
+    TrajectoryValidator,
+    aabb_overlaps,
+    batched_link_poses,
+    link_poses,
+)
 from pomona.sim.generate import START_JOINTS_RAD
 
 SEED = 1010  # a held-out benchmark scene with reachable apples (the twin says 0, 1, 4, 5, 7, 9, ...)
@@ -96,6 +101,42 @@ def test_checker_agrees_with_independent_validator(world):
             n_hit += 1
             assert c
     assert n_free > 30 and n_hit > 10  # both outcomes are exercised
+
+
+def _brute_force_point_hits(val: TrajectoryValidator, qs: np.ndarray) -> list[tuple[int, str]]:
+    """The validator's hard-point hits by testing every point against every posed shape (no KD-tree)."""
+    poses = batched_link_poses(qs)
+    out = []
+    for sh in val.shapes:
+        T = poses[sh.link] @ sh.T_local
+        for i in range(len(qs)):
+            c, R = T[i, :3, 3], T[i, :3, :3]
+            p = val.points
+            if sh.kind == "capsule":
+                r, h = sh.size
+                a, v = c - h * R[:, 2], 2 * h * R[:, 2]
+                t = np.clip((p - a) @ v / (v @ v), 0.0, 1.0)
+                inside = np.linalg.norm(p - (a + t[:, None] * v), axis=1) <= r
+            elif sh.kind == "box":
+                inside = np.all(np.abs((p - c) @ R) <= sh.size, axis=1)
+            else:
+                inside = np.linalg.norm(p - c, axis=1) <= sh.size[0]
+            if inside.any():
+                out.append((i, f"{sh.link}~hard_point"))
+                break
+    return out
+
+
+def test_validator_point_hits_equal_a_brute_force_test(world):
+    """The KD-tree prefilter and the batched inside tests find the first colliding sample of every shape,
+    as testing every hard point against every shape does (configurations near the canopy, half hitting)."""
+    _, ps = world
+    val = TrajectoryValidator(ps, None)
+    rng = np.random.default_rng(7)
+    qs = rng.uniform(rd.lower_limits_rad(), rd.upper_limits_rad(), (120, 6))
+    fast = [h for h in val.hits(qs) if h[1].endswith("~hard_point")]
+    assert fast == _brute_force_point_hits(val, qs)
+    assert len(fast) >= 3  # several shapes hit points
 
 
 @pytest.mark.parametrize("block", [1, 7, 32, 1000])
@@ -223,6 +264,21 @@ def test_reversed_timing_plays_the_same_motion_backwards_within_the_limits(kind)
     fd = (back.positions_rad[mid + 1] - back.positions_rad[mid - 1]) / (back.times_s[mid + 1] - back.times_s[mid - 1])
     np.testing.assert_allclose(back.velocities_rad_s[mid], fd, atol=0.05 * np.abs(fd).max() + 1e-3)
     assert timing.check_limits(back, 0.8) == []
+
+
+def test_toppra_with_reused_constraints_equals_a_fresh_build():
+    """The cached TOPP-RA constraints are not changed by a run: a later run gives what fresh ones give."""
+    rng = np.random.default_rng(11)
+    paths = [np.cumsum(rng.normal(0, 0.15, (6, 6)), axis=0) + Q_START for _ in range(2)]
+    timing._toppra_constraints.cache_clear()
+    fresh = timing.time_toppra(paths[0], 0.8, "a")
+    timing.time_toppra(paths[1], 0.8, "b")
+    timing.time_toppra(paths[1], 0.5, "c")
+    again = timing.time_toppra(paths[0], 0.8, "a")
+    assert fresh is not None and again is not None
+    assert timing._toppra_constraints.cache_info().hits >= 1
+    for f in ("times_s", "positions_rad", "velocities_rad_s", "accelerations_rad_s2"):
+        np.testing.assert_array_equal(getattr(fresh, f), getattr(again, f))
 
 
 def test_lower_bound_is_met_by_a_straight_move():

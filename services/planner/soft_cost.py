@@ -12,30 +12,39 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-import pinocchio as pin
 from pomona.common import robot as robot_lib
+from pomona.common.ik_kernel import frame_positions, joint_placements
 from pomona.services.planner.scene import PlanningScene
 
 PROBE_FRAMES = ("tool_frame", "gripper_base_link", "upper_wrist_link", "lower_wrist_link")
 
 
 @lru_cache(maxsize=1)
-def _model() -> tuple[pin.Model, list[int]]:
+def _probe_chain() -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
+    """(joint placements, nq, each probe frame's parent joint, its origin in that joint's frame)."""
     m = robot_lib.build_model()
-    return m, [m.getFrameId(f) for f in PROBE_FRAMES]
+    frames = [m.frames[m.getFrameId(f)] for f in PROBE_FRAMES]
+    return (joint_placements(m), int(m.nq), np.array([f.parentJoint for f in frames], np.int64),
+            np.array([f.placement.translation for f in frames], np.float64))
+
+
+def probe_points_base_m(qs: np.ndarray) -> np.ndarray:
+    """(n, len(PROBE_FRAMES), 3): the probe frames' origins in base_link over the configurations ``qs``
+    (n, 6), by the compiled forward kinematics (``ik_kernel.frame_positions``)."""
+    qs = np.ascontiguousarray(qs, np.float64)
+    if qs.ndim != 2 or qs.shape[1] != 6:
+        raise ValueError(f"probe_points_base_m: expected configurations of shape (n, 6), got {qs.shape}")
+    M_joint, nq, frame_joint, frame_offset = _probe_chain()
+    out = np.empty((len(qs), len(PROBE_FRAMES), 3))
+    frame_positions(qs, M_joint, nq, frame_joint, frame_offset, out)
+    return out
 
 
 def leaf_cost(scene: PlanningScene, qs: np.ndarray) -> int:
     """Leaf voxels touched by the probe points over the configurations ``qs`` (n, 6)."""
     if scene.n_soft_voxels == 0 or len(qs) == 0:
         return 0
-    m, fids = _model()
-    d = m.createData()
-    pts: list[np.ndarray] = []
-    for q in qs:
-        pin.framesForwardKinematics(m, d, q)
-        pts.extend(d.oMf[f].translation for f in fids)
-    return int(np.count_nonzero(scene.soft_occupied(np.array(pts))))
+    return int(np.count_nonzero(scene.soft_occupied(probe_points_base_m(np.asarray(qs)))))
 
 
 def line_leaf_voxels(scene: PlanningScene, grasp_base_m: np.ndarray, approach: np.ndarray, backoff_m: float,

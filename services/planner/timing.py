@@ -14,6 +14,8 @@ acceleration scaling factors, both 0.8 in the thesis).
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 import toppra as ta
 import toppra.algorithm as algo
@@ -113,20 +115,26 @@ def time_toppra(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 
     return None
 
 
+@lru_cache(maxsize=32)
+def _toppra_constraints(speed_scale: float, margin: float) -> tuple[constraint.Constraint, constraint.Constraint]:
+    """The velocity and acceleration constraints at ``speed_scale`` tightened by ``margin``. Built once
+    per pair: toppra's constructors format their limit arrays into messages, about 2.5 ms a call."""
+    v, a = limits(speed_scale)
+    v, a = v * margin, a * margin
+    return (constraint.JointVelocityConstraint(np.c_[-v, v]), constraint.JointAccelerationConstraint(np.c_[-a, a]))
+
+
 def _toppra_once(path: np.ndarray, speed_scale: float, label: str, dt_s: float, gridpoints: int,
                  margin: float) -> JointTrajectory | None:
     ta.setup_logging("ERROR")
-    v, a = limits(speed_scale)
-    v, a = v * margin, a * margin
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
     keep = np.concatenate([[True], np.diff(s) > 1e-9])
     path, s = path[keep], s[keep]
     if len(path) < 2:
         return None
     spline = ta.SplineInterpolator(s, path, bc_type="clamped")
-    inst = algo.TOPPRA([constraint.JointVelocityConstraint(np.c_[-v, v]),
-                        constraint.JointAccelerationConstraint(np.c_[-a, a])],
-                       spline, gridpoints=np.linspace(0, s[-1], gridpoints), parametrizer="ParametrizeConstAccel")
+    inst = algo.TOPPRA(list(_toppra_constraints(float(speed_scale), float(margin))), spline,
+                       gridpoints=np.linspace(0, s[-1], gridpoints), parametrizer="ParametrizeConstAccel")
     jt = inst.compute_trajectory(0.0, 0.0)
     if jt is None:
         return None

@@ -10,6 +10,7 @@ bound with its own constants). Self-collision is left to the checker.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import fcl
@@ -246,23 +247,10 @@ class TrajectoryValidator:
                     centres, rad = c[:, None, :], bound
                 dist, _ = self.tree.query(centres.reshape(-1, 3), distance_upper_bound=rad)
                 flagged = np.nonzero(np.any(dist.reshape(len(qs), -1) <= rad, axis=1))[0]
-                cand = self.tree.query_ball_point(c[flagged], bound) if len(flagged) else []
-                for i, idx in zip(flagged, cand, strict=True):
-                    if not idx:
-                        continue
-                    p = self.points[idx]
-                    if sh.kind == "capsule":
-                        v = b[i] - a[i]
-                        t = np.clip((p - a[i]) @ v / (v @ v), 0.0, 1.0)
-                        inside = np.linalg.norm(p - (a[i] + t[:, None] * v), axis=1) <= r
-                    elif sh.kind == "box":
-                        local = (p - c[i]) @ R[i]
-                        inside = np.all(np.abs(local) <= sh.size, axis=1)
-                    else:
-                        inside = np.linalg.norm(p - c[i], axis=1) <= bound
-                    if np.any(inside):
-                        found.append((int(i), f"{sh.link}~hard_point"))
-                        break
+                ends = (a, b) if sh.kind == "capsule" else (c, c)
+                first = self._first_point_hit(sh, flagged, c, R, *ends, bound)
+                if first is not None:
+                    found.append((first, f"{sh.link}~hard_point"))
             if not len(self.prims):
                 continue
             prim_ok = ~self.prim_cell if sh.link in ("base_link", "shoulder_link") else None  # on the platform
@@ -274,6 +262,33 @@ class TrajectoryValidator:
                     found.append((int(i), f"{sh.link}~{self.prims[k][0]}"))
                     break
         return found
+
+    def _first_point_hit(self, sh: _Shape, flagged: np.ndarray, c: np.ndarray, R: np.ndarray,
+                         a: np.ndarray, b: np.ndarray, bound: float) -> int | None:
+        """The first of the ``flagged`` samples with a hard point inside shape ``sh`` (posed at ``c``,
+        ``R``; a capsule's axis from ``a`` to ``b``, unused for the other kinds), or None. Every (sample, point) pair within ``bound``
+        of the shape's centre is tested at once."""
+        if self.tree is None or len(flagged) == 0:
+            return None
+        cand = self.tree.query_ball_point(c[flagged], bound)
+        lens = np.fromiter((len(x) for x in cand), np.int64, len(cand))
+        n = int(lens.sum())
+        if n == 0:
+            return None
+        si = np.repeat(flagged, lens)  # the sample of each candidate point, in sample order
+        p = self.points[np.fromiter(itertools.chain.from_iterable(cand), np.int64, n)]
+        if sh.kind == "capsule":
+            r = sh.size[0]
+            a_s, v = a[si], b[si] - a[si]
+            t = np.clip(np.einsum("nj,nj->n", p - a_s, v) / np.einsum("nj,nj->n", v, v), 0.0, 1.0)
+            inside = np.linalg.norm(p - (a_s + t[:, None] * v), axis=1) <= r
+        elif sh.kind == "box":
+            local = np.einsum("nj,nji->ni", p - c[si], R[si])
+            inside = np.all(np.abs(local) <= sh.size, axis=1)
+        else:
+            inside = np.linalg.norm(p - c[si], axis=1) <= bound
+        hit = si[inside]
+        return int(hit[0]) if hit.size else None
 
     def config_hits(self, q: np.ndarray) -> str:
         h = self.hits(np.asarray(q, float)[None, :])
