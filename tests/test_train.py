@@ -17,9 +17,9 @@ from pomona.services.perception.augment import (
     mosaic,
 )
 from pomona.services.perception.infer import Segmenter
-from pomona.services.perception.model import OFFSET_SCALE_PX
+from pomona.services.perception.model import OFFSET_SCALE_PX, ModelConfig, build_model
 from pomona.services.perception.toy_scenes import toy_sample
-from pomona.services.perception.train import TrainConfig, make_targets, train
+from pomona.services.perception.train import TrainConfig, load_init_weights, make_targets, train
 
 # class colours that survive the image warp: a pixel's colour tells its class
 PALETTE = np.array([(0, 200, 0), (250, 0, 0), (120, 60, 0), (255, 255, 255), (0, 0, 250)], np.uint8)
@@ -98,6 +98,38 @@ def test_tiny_training_run_learns_and_writes_outputs(tmp_path):
     assert seg.infer(samples[0].rgb).class_map.shape == (96, 128)
 
 
+def test_instance_blocks_start_as_identity_from_smaller_weights():
+    """Weights without the instance heads' blocks load into a model with them and give the same outputs."""
+    import torch
+
+    torch.manual_seed(0)
+    small = build_model(ModelConfig()).eval()
+    for p in small.parameters():  # move every BN off its default so the copy is really tested
+        p.data.add_(0.05 * torch.randn_like(p))
+    big = build_model(ModelConfig(inst_blocks=2)).eval()
+    new = load_init_weights(big, small)
+    assert new and all(k.startswith("inst_blocks.") for k in new)
+    x = torch.randn(1, 3, 64, 96)
+    with torch.no_grad():
+        a, b = small(x), big(x)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    # the blocks train: after a step away from zero, the heads' outputs change
+    for blk in big.inst_blocks:
+        blk.bn2.weight.data.fill_(0.5)
+    with torch.no_grad():
+        assert not torch.equal(big(x)["offset"], a["offset"])
+        assert torch.equal(big(x)["semantic"], a["semantic"])  # the semantic path does not see them
+
+
+def test_init_weights_that_do_not_fit_are_refused():
+    wider = build_model(ModelConfig(c4=48))
+    with pytest.raises(RuntimeError, match="size mismatch"):
+        load_init_weights(build_model(ModelConfig()), wider)
+    with pytest.raises(ValueError, match="unexpected"):
+        load_init_weights(build_model(ModelConfig()), build_model(ModelConfig(inst_blocks=1)))
+
+
 def test_sgd_optimizer_runs(tmp_path):
     samples = [toy_sample(i, 64, 96) for i in range(2)]
     cfg = TrainConfig(epochs=1, steps_per_epoch=2, batch=2, crop_hw=(64, 96), optimizer="sgd", lr=0.05,
@@ -121,3 +153,24 @@ def test_hpo_runs_trials_into_sqlite(tmp_path):
 
     study = optuna.load_study(study_name="pomona-seg", storage=f"sqlite:///{tmp_path / 'optuna.db'}")
     assert len(study.trials) == 2
+
+
+def test_apple_recolouring_changes_only_apples_and_keeps_the_shading():
+    import cv2
+    from pomona.services.perception.augment import APPLE_HUE_RANGE, recolour_apples
+
+    s = toy_sample(3, 96, 128)
+    rgb = s.rgb.copy()
+    apples = s.instance_map >= 0
+    assert apples.any()
+    rgb[apples] = (200, 30, 30)  # red apples
+    rng = np.random.default_rng(0)
+    assert recolour_apples(rgb, s.instance_map, rng, 0.0) is rgb  # off: untouched, no draws
+    assert rng.random() == np.random.default_rng(0).random()
+    out = recolour_apples(rgb, s.instance_map, np.random.default_rng(1), 1.0)
+    grown = cv2.dilate(apples.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    assert np.array_equal(out[~grown], rgb[~grown])
+    hsv_in, hsv_out = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV), cv2.cvtColor(out, cv2.COLOR_RGB2HSV)
+    hue = hsv_out[..., 0][apples].astype(int)
+    assert hue.min() >= APPLE_HUE_RANGE[0] - 1 and hue.max() <= APPLE_HUE_RANGE[1] + 1
+    assert np.abs(hsv_out[..., 2][apples].astype(int) - hsv_in[..., 2][apples]).max() <= 2  # shading kept

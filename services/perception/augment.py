@@ -1,7 +1,8 @@
 """Training augmentations, as the thesis lists them, applied consistently to image and labels.
 
 hsv, fliplr, flipud, rotation (degrees), scale, translate, shear, perspective, mosaic, mixup and
-copy-paste (names and meaning as in the thesis's Optuna space, table 6.1). Every transform takes
+copy-paste (names and meaning as in the thesis's Optuna space, table 6.1), and one of ours:
+``apple_hue``, apple instances recoloured green-yellow (:func:`recolour_apples`). Every transform takes
 and returns ``(rgb uint8 HxWx3, class_map uint8 HxW, instance_map int32 HxW)``; geometric ones
 warp the labels with nearest-neighbour sampling and the same matrix, so labels stay aligned.
 
@@ -40,6 +41,7 @@ class AugmentConfig:
     mosaic: float = 0.3
     mixup: float = 0.1
     copy_paste: float = 0.3
+    apple_hue: float = 0.0  # probability that an apple instance is recoloured to a green-yellow hue
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -63,6 +65,34 @@ def augment_hsv(rgb: np.ndarray, rng: np.random.Generator, h: float, s: float, v
     lut_v = np.clip(x * gains[2], 0, 255).astype(np.uint8)
     hsv = cv2.merge((cv2.LUT(hue, lut_h), cv2.LUT(sat, lut_s), cv2.LUT(val, lut_v)))
     return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+
+
+APPLE_HUE_RANGE = (28, 46)
+"""OpenCV hue units (degrees / 2): yellow-green to green, where the twin's green apples lie (about 30-45)."""
+
+
+def recolour_apples(rgb: np.ndarray, inst: np.ndarray, rng: np.random.Generator, p: float) -> np.ndarray:
+    """Each apple instance, with probability ``p``, gets one new hue from :data:`APPLE_HUE_RANGE` (its
+    saturation and shading kept; its mask grown by 1 px so that no red rim is left). Labels are unchanged.
+
+    On twin validation frames the semantic map missed mostly green apples (30 of its 38 misses), which are
+    about a quarter of the apples: this gives the network more of them (docs/BENCHMARKS.md, Perception)."""
+    if p <= 0:
+        return rgb
+    ids = np.unique(inst[inst >= 0])
+    chosen = ids[rng.random(ids.size) < p]
+    if chosen.size == 0:
+        return rgb
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    kernel = np.ones((3, 3), np.uint8)
+    changed = np.zeros(inst.shape, bool)
+    for i in chosen.tolist():
+        m = cv2.dilate((inst == i).astype(np.uint8), kernel).astype(bool)
+        hsv[..., 0][m] = int(rng.integers(APPLE_HUE_RANGE[0], APPLE_HUE_RANGE[1] + 1))
+        changed |= m
+    out = rgb.copy()  # only the recoloured pixels: the HSV round trip is not exact in uint8
+    out[changed] = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[changed]
+    return out
 
 
 def flip(t: Triple, axis: int) -> Triple:
@@ -204,5 +234,6 @@ class Augmenter:
             t = flip(t, 1)
         if rng.random() < cfg.flipud:
             t = flip(t, 0)
-        rgb = augment_hsv(t[0], rng, cfg.hsv_h, cfg.hsv_s, cfg.hsv_v)
+        rgb = recolour_apples(t[0], t[2], rng, cfg.apple_hue)
+        rgb = augment_hsv(rgb, rng, cfg.hsv_h, cfg.hsv_s, cfg.hsv_v)
         return rgb, t[1], t[2]

@@ -45,6 +45,7 @@ class ModelConfig:
     blocks4: int = 1
     blocks8: int = 2
     blocks16: int = 4
+    inst_blocks: int = 0  # residual blocks at 1/4 resolution feeding only the centre and offset heads
     n_classes: int = N_CLASSES
 
     def to_dict(self) -> dict[str, int]:
@@ -127,6 +128,13 @@ class PomonaSegNet(nn.Module):
         self.head_dw = _conv_bn(c.full * 4, c.full * 4, 3, groups=c.full * 4)
         self.head_out = nn.Conv2d(c.full * 4, c.n_classes * 4, 1)
         self.d2s = nn.PixelShuffle(2)
+        # the instance heads' own blocks, dilated 2, 4, 8, ...: an offset must point up to an apple's
+        # radius (100+ px when close) to its centre; their last BN starts at zero, so each block starts
+        # as the identity and weights trained without them load unchanged (train.load_init_weights)
+        blocks = [DSBlock(c.c4, dilation=2 ** (i + 1)) for i in range(c.inst_blocks)]
+        for block in blocks:
+            nn.init.zeros_(block.bn2.weight)
+        self.inst_blocks = nn.Sequential(*blocks)
         self.inst = _conv_bn(c.c4, c.c4, 3, groups=c.c4)
         self.heat_head = nn.Conv2d(c.c4, 1, 1)
         self.offset_head = nn.Conv2d(c.c4, 2, 1)
@@ -143,7 +151,7 @@ class PomonaSegNet(nn.Module):
         d4 = self.fuse4(d8, f4)
         d2 = self.fuse2(d4, f2)
         h = self.head_dw(self.head_in(torch.cat([d2, raw2], dim=1)))
-        inst = self.inst(d4)
+        inst = self.inst(self.inst_blocks(d4))
         return {
             "semantic": self.d2s(self.head_out(h)),
             "heatmap": self.heat_head(inst),

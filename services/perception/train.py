@@ -44,6 +44,7 @@ from pomona.services.perception.model import (
     build_model,
     fuse_for_inference,
 )
+from torch import nn
 
 HEAT_STRIDE = 4
 HEAT_SIGMA_PX = 8.0  # Gaussian of the centre target, full-resolution pixels
@@ -295,6 +296,24 @@ def make_optimizer(model: PomonaSegNet, cfg: TrainConfig) -> torch.optim.Optimiz
     raise ValueError(f"optimizer: expected 'sgd' or 'adamw', got {cfg.optimizer!r}")
 
 
+INIT_NEW_PREFIXES = ("inst_blocks.",)
+"""Layers that weights from a smaller configuration may lack: they start as built (the identity)."""
+
+
+def load_init_weights(model: nn.Module, source: nn.Module) -> list[str]:
+    """Copy ``source``'s weights into ``model``; returns the keys ``model`` has and ``source`` lacks.
+
+    Only layers under :data:`INIT_NEW_PREFIXES` may be missing (they start as the identity, so the
+    network computes what ``source`` did). Any other missing or extra key, or a shape mismatch, raises.
+    """
+    result = model.load_state_dict(source.state_dict(), strict=False)
+    bad_missing = [k for k in result.missing_keys if not k.startswith(INIT_NEW_PREFIXES)]
+    if bad_missing or result.unexpected_keys:
+        raise ValueError(f"--init weights do not fit this model: missing {bad_missing}, unexpected "
+                         f"{list(result.unexpected_keys)} (only {INIT_NEW_PREFIXES} layers may be new)")
+    return list(result.missing_keys)
+
+
 def train(
     train_samples: Sequence[LabeledSample],
     val_samples: Sequence[LabeledSample],
@@ -316,7 +335,7 @@ def train(
     if init_weights:
         from pomona.services.perception.infer import load_checkpoint
 
-        model.load_state_dict(load_checkpoint(init_weights)[0].state_dict())
+        load_init_weights(model, load_checkpoint(init_weights)[0])
     model = model.to(memory_format=torch.channels_last)
     opt = make_optimizer(model, cfg)
     sampler = BatchSampler(train_samples, cfg)
