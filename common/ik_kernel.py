@@ -24,7 +24,7 @@ import numpy as np
 import pinocchio as pin
 
 __all__ = ["chain_for_frame", "fk_and_jacobian", "frame_positions", "joint_frames", "joint_placements", "lm_run",
-           "log3"]
+           "log3", "pose_point"]
 
 def joint_placements(model: pin.Model) -> np.ndarray:
     """M_joint (nq, 4, 4): each joint's placement in its parent joint's frame, for a serial pinocchio model
@@ -69,6 +69,14 @@ def joint_frames(q, M_joint, n_used, T_out):
 
 
 @numba.njit(cache=True)
+def pose_point(T_joint, j, c, out):
+    """out (3,) <- the point ``c`` (3,) of joint ``j``'s frame (0 = base) in base axes, with ``T_joint`` as
+    :func:`joint_frames` fills it."""
+    for r in range(3):
+        out[r] = T_joint[j, r, 0] * c[0] + T_joint[j, r, 1] * c[1] + T_joint[j, r, 2] * c[2] + T_joint[j, r, 3]
+
+
+@numba.njit(cache=True)
 def frame_positions(qs, M_joint, n_used, frame_joint, frame_offset, out):
     """out[s, f] <- the base-frame position of frame f at configuration qs[s]: the point
     ``frame_offset[f]`` (3,) of joint ``frame_joint[f]``'s frame (0 = base), posed by :func:`joint_frames`."""
@@ -76,10 +84,7 @@ def frame_positions(qs, M_joint, n_used, frame_joint, frame_offset, out):
     for s in range(qs.shape[0]):
         joint_frames(qs[s], M_joint, n_used, T)
         for f in range(frame_joint.shape[0]):
-            j = frame_joint[f]
-            for r in range(3):
-                out[s, f, r] = (T[j, r, 0] * frame_offset[f, 0] + T[j, r, 1] * frame_offset[f, 1]
-                                + T[j, r, 2] * frame_offset[f, 2] + T[j, r, 3])
+            pose_point(T, frame_joint[f], frame_offset[f], out[s, f])
 
 
 @numba.njit(cache=True)

@@ -25,7 +25,7 @@ import math
 import numba
 import numpy as np
 import pinocchio as pin
-from pomona.common.ik_kernel import joint_frames, joint_placements
+from pomona.common.ik_kernel import joint_frames, joint_placements, pose_point
 from pomona.services.planner.scene import PlanningScene
 
 __all__ = ["Certifier", "OccupancyPyramid", "robot_spheres"]
@@ -35,8 +35,9 @@ SQRT3 = math.sqrt(3.0)
 
 class OccupancyPyramid:
     """Occupied voxel boxes (``resolution_m``, on the lattice aligned at the origin; given by their
-    integer keys floor(centre / resolution), repeats allowed) and their coarser levels (each cell of level k+1 is occupied when one of its 2x2x2 children is), for the distance test
-    of :func:`_ball_clear`: is any occupied voxel box within a distance of a point."""
+    integer keys floor(centre / resolution), repeats allowed) and their coarser levels (each cell of
+    level k+1 is occupied when one of its 2x2x2 children is), for the distance test of
+    :func:`_ball_clear`: is any occupied voxel box within a distance of a point."""
 
     def __init__(self, voxel_keys: np.ndarray, resolution_m: float) -> None:
         self.resolution_m = float(resolution_m)
@@ -239,12 +240,6 @@ def _ball_clear(p, d, cells, offsets, shapes, origin, res, stack):
 
 
 @numba.njit(cache=True)
-def _pose(T_joint, J, c, out):
-    for r in range(3):
-        out[r] = T_joint[J, r, 0] * c[0] + T_joint[J, r, 1] * c[1] + T_joint[J, r, 2] * c[2] + T_joint[J, r, 3]
-
-
-@numba.njit(cache=True)
 def _env_clear(p, need, kinds, cells, offsets, shapes, origin, res, boxes, stack):
     """Is the ball of radius ``need`` at ``p`` clear of the obstacle sets in ``kinds``?"""
     # hard voxels and apples: one pyramid holds both
@@ -281,12 +276,12 @@ def _certify(qs, M_joint, centre, radius, shape_range, shape_joint, shape_centre
         posed[:] = False
         ok = True
         for h in range(nshape):  # each shape against the obstacles: its sphere, else its cover
-            _pose(T_joint, shape_joint[h], shape_centre[h], shape_world[h])
+            pose_point(T_joint, shape_joint[h], shape_centre[h], shape_world[h])
             if _env_clear(shape_world[h], shape_radius[h] + env_margin, shape_kinds[h], cells, offsets, shapes,
                           origin, res, boxes, stack):
                 continue
             for k in range(shape_range[h, 0], shape_range[h, 1]):
-                _pose(T_joint, shape_joint[h], centre[k], world[k])
+                pose_point(T_joint, shape_joint[h], centre[k], world[k])
                 posed[k] = True
                 if not _env_clear(world[k], radius[k] + env_margin, shape_kinds[h], cells, offsets, shapes, origin,
                                   res, boxes, stack):
@@ -304,11 +299,11 @@ def _certify(qs, M_joint, centre, radius, shape_range, shape_joint, shape_centre
                     continue
                 for a in range(shape_range[ha, 0], shape_range[ha, 1]):
                     if not posed[a]:
-                        _pose(T_joint, shape_joint[ha], centre[a], world[a])
+                        pose_point(T_joint, shape_joint[ha], centre[a], world[a])
                         posed[a] = True
                     for b in range(shape_range[hb, 0], shape_range[hb, 1]):
                         if not posed[b]:
-                            _pose(T_joint, shape_joint[hb], centre[b], world[b])
+                            pose_point(T_joint, shape_joint[hb], centre[b], world[b])
                             posed[b] = True
                         dx, dy, dz = world[a, 0] - world[b, 0], world[a, 1] - world[b, 1], world[a, 2] - world[b, 2]
                         if math.sqrt(dx * dx + dy * dy + dz * dz) - radius[a] - radius[b] <= self_margin:
