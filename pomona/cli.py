@@ -35,6 +35,7 @@ SUBCOMMANDS: tuple[Subcommand, ...] = (
     Subcommand("dataset", "pomona.services.perception.dataset_cli", "generate or import labeled datasets"),
     Subcommand("train", "pomona.services.perception.train", "train the segmentation model"),
     Subcommand("evaluate", "pomona.services.perception.evaluate", "evaluate a segmentation model on a dataset"),
+    Subcommand("soup", "pomona.services.perception.soup", "interpolate two checkpoints in weight space (a model soup)"),
     Subcommand("bench", "pomona.bench.cli", "run a benchmark (codec, camera, perception, planner, harvest)"),
     Subcommand("viz", "pomona.viz", "dashboard bridge: subscribe to the keys and show them in Rerun"),
 )

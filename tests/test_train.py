@@ -174,3 +174,87 @@ def test_apple_recolouring_changes_only_apples_and_keeps_the_shading():
     hue = hsv_out[..., 0][apples].astype(int)
     assert hue.min() >= APPLE_HUE_RANGE[0] - 1 and hue.max() <= APPLE_HUE_RANGE[1] + 1
     assert np.abs(hsv_out[..., 2][apples].astype(int) - hsv_in[..., 2][apples]).max() <= 2  # shading kept
+
+
+def test_weight_average_follows_the_recurrence_and_copies_buffers():
+    import torch
+    from pomona.services.perception.train import WeightAverage
+
+    torch.manual_seed(1)
+    model = build_model(ModelConfig())
+    avg = WeightAverage(model, 0.9)
+    start = [p.detach().clone() for p in model.parameters()]
+    expected = [s.clone() for s in start]
+    for _ in range(3):  # three "steps": move the weights, update, and the closed form by hand
+        with torch.no_grad():
+            for p in model.parameters():
+                p.add_(0.1 * torch.randn_like(p))
+            for b in model.buffers():
+                if b.is_floating_point():
+                    b.add_(1.0)
+        avg.update(model)
+        expected = [0.9 * e + 0.1 * p.detach() for e, p in zip(expected, model.parameters(), strict=True)]
+    for e, a in zip(expected, avg.model.parameters(), strict=True):
+        torch.testing.assert_close(a, e, rtol=1e-5, atol=1e-6)  # float32
+    for b, a in zip(model.buffers(), avg.model.buffers(), strict=True):
+        assert torch.equal(a, b)
+    assert not any(p.requires_grad for p in avg.model.parameters())
+    with pytest.raises(ValueError, match=r"\[0, 1\)"):
+        WeightAverage(model, 1.0)
+
+
+def test_training_with_ema_saves_the_average(tmp_path):
+    import torch
+    from pomona.services.perception.infer import load_checkpoint
+
+    samples = [toy_sample(i, 64, 96) for i in range(2)]
+    cfg = TrainConfig(epochs=1, steps_per_epoch=3, batch=2, crop_hw=(64, 96), lr=5e-3, warmup_steps=1,
+                      augment=NO_AUGMENT, ema_decay=0.5, seed=3)
+    train(samples, samples, tmp_path / "ema", cfg, progress=False)
+    train(samples, samples, tmp_path / "raw", dataclasses.replace(cfg, ema_decay=0.0), progress=False)
+    ema, _ = load_checkpoint(tmp_path / "ema" / "last.pt")
+    raw, _ = load_checkpoint(tmp_path / "raw" / "last.pt")
+    torch.manual_seed(3)  # train() seeds, then builds: the same start
+    init = build_model(ModelConfig())
+    # the same run (seeded) with the average saved: each weight moved the same way as the raw one
+    k = next(n for n, p in raw.named_parameters() if p.ndim > 1)
+    e, r, s = ema.state_dict()[k], raw.state_dict()[k], init.state_dict()[k]
+    assert not torch.equal(e, r)
+    assert torch.all((e - s) * (r - s) >= -1e-7)  # on the same side of the start as the raw weight
+
+
+def test_class_weight_and_ema_flags_parse_and_refuse_bad_values():
+    from pomona.services.perception.train import build_parser, config_from_args
+
+    a = build_parser().parse_args(["--data", "d", "--out", "o", "--class-weights", "1,2,2,10,1",
+                                   "--dice-weight", "1.0", "--ema", "0.998"])
+    cfg = config_from_args(a)
+    assert cfg.class_weights == (1.0, 2.0, 2.0, 10.0, 1.0) and cfg.dice_weight == 1.0 and cfg.ema_decay == 0.998
+    assert config_from_args(build_parser().parse_args(["--data", "d", "--out", "o"])).class_weights == (1.0, 2.0, 2.0, 6.0, 1.0)
+    for bad in ("1,2,2,6", "1,2,x,6,1", "1,2,2,-6,1"):
+        with pytest.raises(SystemExit, match="class-weights"):
+            config_from_args(build_parser().parse_args(["--data", "d", "--out", "o", "--class-weights", bad]))
+
+
+def test_batches_from_worker_processes_train_and_devices_are_checked(tmp_path):
+    import torch
+    from pomona.services.perception.train import batch_stream, resolve_device
+
+    samples = [toy_sample(i, 64, 96) for i in range(3)]
+    cfg = TrainConfig(epochs=1, steps_per_epoch=2, batch=2, crop_hw=(64, 96), lr=5e-3, warmup_steps=1,
+                      augment=NO_AUGMENT, workers=2, seed=5)
+    stream = batch_stream(samples, cfg)
+    a, b = next(stream), next(stream)
+    assert a["image"].shape == (2, 3, 64, 96) and a["class"].dtype == torch.int64
+    assert not torch.equal(a["image"], b["image"])  # two workers, two streams (or two draws of one)
+    del stream
+    assert train(samples, samples[:1], tmp_path, cfg, progress=False)["history"][0]["step"] == 2
+    assert resolve_device("cpu") == torch.device("cpu")
+    for bad in ("gpu", "cuda:x", "tpu:0"):
+        with pytest.raises(ValueError, match="expected 'cpu', 'cuda' or 'cuda:N'"):
+            resolve_device(bad)
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            resolve_device("cuda")
+        with pytest.raises(ValueError, match="no CUDA device"):
+            train(samples, samples[:1], tmp_path, dataclasses.replace(cfg, device="cuda", workers=0), progress=False)

@@ -9,7 +9,10 @@
 * optimisers: SGD (momentum, nesterov) or AdamW, cosine learning-rate decay with warm-up;
 * after each epoch the validation set is evaluated with :class:`metrics.SegmentationEvaluator`;
   ``last.pt`` is always written, ``best.pt`` when the validation metric (mean mask AP50-95,
-  the thesis's objective) improves; ``history.json`` and ``training.png`` (loss and metric curves).
+  the thesis's objective) improves; ``history.json`` and ``training.png`` (loss and metric curves);
+  with ``--ema DECAY`` both hold a moving average of the weights instead of the last step's;
+* ``--device cuda`` trains (and validates) on a GPU; ``--workers N`` makes the augmented batches in N
+  processes, which a GPU needs to be kept busy (the default, 0, makes them in the training process).
 """
 
 from __future__ import annotations
@@ -20,8 +23,8 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +69,11 @@ class TrainConfig:
     dice_weight: float = 0.5
     heat_weight: float = 1.0
     offset_weight: float = 1.0
+    # > 0: validate and save an exponential moving average of the weights (this decay per step; BatchNorm
+    # statistics copied), which smooths the step-to-step noise of fine-tuning at a small batch
+    ema_decay: float = 0.0
+    device: str = "cpu"  # 'cpu', 'cuda' or 'cuda:N'
+    workers: int = 0  # > 0: batches made (augmented) in this many worker processes
     seed: int = 0
     threads: int = 1  # on a shared 2-core machine, 2 torch threads were 5-8x slower than 1
     val_fraction: float = 0.1
@@ -136,7 +144,7 @@ def soft_dice(logits: torch.Tensor, labels: torch.Tensor, cls: int) -> torch.Ten
 
 
 def compute_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg: TrainConfig) -> dict[str, torch.Tensor]:
-    weights = torch.tensor(cfg.class_weights, dtype=torch.float32)
+    weights = torch.tensor(cfg.class_weights, dtype=torch.float32, device=out["semantic"].device)
     ce = nnf.cross_entropy(out["semantic"], batch["class"], weight=weights)
     dice = soft_dice(out["semantic"], batch["class"], int(PixelClass.METAL_WIRE))
     heat = focal_heatmap_loss(out["heatmap"][:, 0], batch["heat"])
@@ -188,6 +196,43 @@ class BatchSampler:
         }
 
 
+class _WorkerBatches(torch.utils.data.IterableDataset):
+    """``BatchSampler`` batches made in DataLoader workers: worker ``k`` draws with seed ``seed + 1000 (k + 1)``,
+    so the workers' streams differ and a run is repeatable for a given number of workers."""
+
+    def __init__(self, samples: Sequence[LabeledSample], cfg: TrainConfig) -> None:
+        self.samples, self.cfg = samples, cfg
+
+    def __iter__(self):
+        info = torch.utils.data.get_worker_info()
+        k = 0 if info is None else info.id
+        torch.set_num_threads(1)
+        sampler = BatchSampler(self.samples, replace(self.cfg, seed=self.cfg.seed + 1000 * (k + 1)))
+        while True:
+            yield sampler.next()
+
+
+def batch_stream(samples: Sequence[LabeledSample], cfg: TrainConfig) -> Iterator[dict[str, torch.Tensor]]:
+    """Endless training batches: made here (``workers`` 0) or in ``cfg.workers`` processes."""
+    if cfg.workers <= 0:
+        sampler = BatchSampler(samples, cfg)
+        while True:
+            yield sampler.next()
+    loader = torch.utils.data.DataLoader(_WorkerBatches(samples, cfg), batch_size=None, num_workers=cfg.workers,
+                                         pin_memory=cfg.device.startswith("cuda"), persistent_workers=True,
+                                         prefetch_factor=4)
+    yield from loader
+
+
+def resolve_device(device: str) -> torch.device:
+    """``device`` checked: 'cpu', 'cuda' or 'cuda:N', the latter only where torch sees CUDA."""
+    if device != "cpu" and device != "cuda" and not (device.startswith("cuda:") and device[5:].isdigit()):
+        raise ValueError(f"device: expected 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} asked for, but torch sees no CUDA device (torch {torch.__version__})")
+    return torch.device(device)
+
+
 def load_samples(path: str | os.PathLike[str], fmt: str | None = None, limit: int | None = None) -> list[LabeledSample]:
     ds = open_dataset(path, fmt)
     n = len(ds) if limit is None else min(limit, len(ds))
@@ -216,12 +261,14 @@ def evaluate_model(model: PomonaSegNet, samples: Sequence[LabeledSample], thresh
     grouping = grouping or GroupingParams()
     ev = SegmentationEvaluator()
     model.eval()
+    device = next(model.parameters()).device
     fused = fuse_for_inference(model).to(memory_format=torch.channels_last)
     with torch.inference_mode():
         for s in samples:
             padded = pad_to_multiple(s.rgb)
-            x = torch.from_numpy(padded).permute(2, 0, 1)[None].float().div_(127.5).sub_(1.0)
+            x = torch.from_numpy(padded).to(device).permute(2, 0, 1)[None].float().div_(127.5).sub_(1.0)
             out = fused(x.contiguous(memory_format=torch.channels_last))
+            out = {k: v.float().cpu() for k, v in out.items()}  # the grouping runs on the CPU
             res = postprocess(out, thr, grouping, s.rgb.shape[:2])
             ev.add(res.class_map, res.confidence, res.instance_map, {i.id: i.score for i in res.instances},
                    s.class_map, s.instance_map)
@@ -300,6 +347,29 @@ INIT_NEW_PREFIXES = ("inst_blocks.",)
 """Layers that weights from a smaller configuration may lack: they start as built (the identity)."""
 
 
+class WeightAverage:
+    """An exponential moving average of a network's weights: ``avg = decay * avg + (1 - decay) * w``
+    after each step for the parameters; buffers (BatchNorm statistics and counters) are copied as they
+    are. ``decay`` in [0, 1); the average starts as a copy of the network."""
+
+    def __init__(self, model: nn.Module, decay: float) -> None:
+        if not 0.0 <= decay < 1.0:
+            raise ValueError(f"ema decay: expected a number in [0, 1), got {decay!r}")
+        import copy
+
+        self.decay = decay
+        self.model = copy.deepcopy(model)
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        for avg, w in zip(self.model.parameters(), model.parameters(), strict=True):
+            avg.lerp_(w.detach(), 1.0 - self.decay)
+        for avg_b, b in zip(self.model.buffers(), model.buffers(), strict=True):
+            avg_b.copy_(b)
+
+
 def load_init_weights(model: nn.Module, source: nn.Module) -> list[str]:
     """Copy ``source``'s weights into ``model``; returns the keys ``model`` has and ``source`` lacks.
 
@@ -327,6 +397,7 @@ def train(
     """Train; returns {'best': metrics summary, 'history': [...], 'best_path': str}."""
     from tqdm import tqdm
 
+    device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     out = Path(out_dir)
@@ -336,9 +407,12 @@ def train(
         from pomona.services.perception.infer import load_checkpoint
 
         load_init_weights(model, load_checkpoint(init_weights)[0])
-    model = model.to(memory_format=torch.channels_last)
+    model = model.to(device).to(memory_format=torch.channels_last)
     opt = make_optimizer(model, cfg)
-    sampler = BatchSampler(train_samples, cfg)
+    ema = WeightAverage(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
+    if not train_samples:
+        raise ValueError("training set is empty")
+    batches = batch_stream(train_samples, cfg)
     total = cfg.epochs * cfg.steps_per_epoch
     history: list[dict] = []
     best_metric = -1.0
@@ -360,12 +434,14 @@ def train(
                     break
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, total, cfg, frac)
-            batch = sampler.next()
+            batch = {k: v.to(device, non_blocking=True) for k, v in next(batches).items()}
             losses = compute_losses(model(batch["image"]), batch, cfg)
             opt.zero_grad(set_to_none=True)
             losses["loss"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
             opt.step()
+            if ema is not None:
+                ema.update(model)
             step += 1
             n_steps += 1
             for k, v in losses.items():
@@ -374,17 +450,18 @@ def train(
         if n_steps == 0:  # the time budget ran out at an epoch boundary
             break
         train_means = {k: v / n_steps for k, v in sums.items()}
-        val = _val_summary(evaluate_model(model, val_samples))
+        kept = ema.model if ema is not None else model  # what is validated and saved
+        val = _val_summary(evaluate_model(kept, val_samples))
         entry = {"epoch": epoch, "step": step, "elapsed_s": time.perf_counter() - t_start,
                  "lr": opt.param_groups[0]["lr"], "train": train_means, "val": val}
         history.append(entry)
         info = {"epoch": epoch, "val": val, "n_train": len(train_samples), "n_val": len(val_samples)}
-        save_checkpoint(out / "last.pt", model, cfg, info)
+        save_checkpoint(out / "last.pt", kept, cfg, info)
         metric = val["mean_mask_ap50_95"] if val["mean_mask_ap50_95"] is not None else 0.0
         if metric > best_metric:
             best_metric = metric
             best_summary = dict(val, epoch=epoch)
-            save_checkpoint(out / "best.pt", model, cfg, info)
+            save_checkpoint(out / "best.pt", kept, cfg, info)
         (out / "history.json").write_text(json.dumps({"config": cfg.to_dict(), "history": history,
                                                       "best": best_summary}, indent=1))
         plot_history(history, out / "training.png")
@@ -415,12 +492,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=None, help="default 3e-3 (adamw) or 0.05 (sgd)")
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared 2-core machine)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (training and its validation)")
+    p.add_argument("--workers", type=int, default=0,
+                   help="processes that make the augmented batches (0: the training process itself)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--warmup-steps", type=int, default=50)
     p.add_argument("--limit", type=int, default=None, help="use at most this many samples")
     p.add_argument("--time-limit-min", type=float, default=None,
                    help="wall-clock budget: the LR schedule follows it and training stops when it is spent")
     p.add_argument("--init", default=None, help="start from these weights")
+    p.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
+                   help="validate and save a moving average of the weights with this decay per step (0: off)")
+    p.add_argument("--class-weights", default=None, metavar="W,W,W,W,W",
+                   help="cross-entropy weights of leaves, apple, branch, metal_wire, background "
+                        f"(default {','.join(f'{w:g}' for w in DEFAULT_CLASS_WEIGHTS)})")
+    p.add_argument("--dice-weight", type=float, default=None, help="weight of the wires' soft Dice (default 0.5)")
     p.add_argument("--augment", default=None, help="JSON dict overriding AugmentConfig fields")
     p.add_argument("--model", default=None, help="JSON dict overriding ModelConfig fields")
     p.add_argument("--hpo", type=int, default=0, metavar="N", help="run an Optuna search of N trials instead")
@@ -444,15 +530,37 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
     aug = AugmentConfig.from_dict(json.loads(a.augment)) if a.augment else AugmentConfig()
     model = ModelConfig.from_dict(json.loads(a.model)) if a.model else ModelConfig()
     lr = a.lr if a.lr is not None else (0.05 if a.optimizer == "sgd" else 3e-3)
+    loss: dict = {}
+    if a.class_weights is not None:
+        loss["class_weights"] = parse_class_weights(a.class_weights)
+    if a.dice_weight is not None:
+        loss["dice_weight"] = a.dice_weight
     return TrainConfig(epochs=a.epochs, steps_per_epoch=a.steps_per_epoch, batch=a.batch, crop_hw=parse_crop(a.crop),
                        optimizer=a.optimizer, lr=lr, weight_decay=a.weight_decay, seed=a.seed, threads=a.threads,
-                       warmup_steps=a.warmup_steps,
-                       augment=aug, model=model)
+                       warmup_steps=a.warmup_steps, ema_decay=a.ema, device=a.device, workers=a.workers,
+                       augment=aug, model=model, **loss)
+
+
+def parse_class_weights(s: str) -> tuple[float, ...]:
+    try:
+        w = tuple(float(v) for v in s.split(","))
+    except ValueError as e:
+        raise SystemExit(f"--class-weights: expected {len(DEFAULT_CLASS_WEIGHTS)} numbers like 1,2,2,6,1, got {s!r}") from e
+    if len(w) != len(DEFAULT_CLASS_WEIGHTS) or not all(math.isfinite(v) and v > 0 for v in w):
+        raise SystemExit(f"--class-weights: expected {len(DEFAULT_CLASS_WEIGHTS)} positive numbers "
+                         f"(leaves, apple, branch, metal_wire, background), got {s!r}")
+    return w
 
 
 def main(argv: list[str]) -> int:
     a = build_parser().parse_args(argv)
     cfg = config_from_args(a)
+    try:
+        resolve_device(cfg.device)
+    except ValueError as exc:
+        raise SystemExit(f"--device: {exc}") from exc
+    if cfg.workers < 0:
+        raise SystemExit(f"--workers: expected 0 or more, got {cfg.workers}")
     torch.set_num_threads(cfg.threads)
     samples = load_samples(a.data, a.format, a.limit)
     if a.val:
