@@ -216,14 +216,18 @@ def test_partial_shortcut_shortens_a_zigzag_and_keeps_it_free(world):
 
 
 def _timed_random_path(kind: str, seed: int, label: str = "x"):
-    """A random 5-waypoint joint path and its timing at 0.8 scaling (``kind``: linear or toppra)."""
+    """A random 5-waypoint joint path and its timing at 0.8 scaling (``kind``: linear, toppra (our
+    engine) or toppra-package)."""
     path = np.cumsum(np.random.default_rng(seed).normal(0, 0.3, (5, 6)), axis=0)
-    traj = timing.time_linear(path, 0.8, label) if kind == "linear" else timing.time_toppra(path, 0.8, label)
+    if kind == "linear":
+        traj = timing.time_linear(path, 0.8, label)
+    else:
+        traj = timing.time_toppra(path, 0.8, label, engine="toppra" if kind == "toppra-package" else "pomona")
     assert traj is not None
     return path, traj
 
 
-@pytest.mark.parametrize("kind", ["linear", "toppra"])
+@pytest.mark.parametrize("kind", ["linear", "toppra", "toppra-package"])
 def test_timing_respects_limits(kind):
     path, traj = _timed_random_path(kind, 4)
     v, a = timing.limits(0.8)
@@ -271,10 +275,10 @@ def test_toppra_with_reused_constraints_equals_a_fresh_build():
     rng = np.random.default_rng(11)
     paths = [np.cumsum(rng.normal(0, 0.15, (6, 6)), axis=0) + Q_START for _ in range(2)]
     timing._toppra_constraints.cache_clear()
-    fresh = timing.time_toppra(paths[0], 0.8, "a")
-    timing.time_toppra(paths[1], 0.8, "b")
-    timing.time_toppra(paths[1], 0.5, "c")
-    again = timing.time_toppra(paths[0], 0.8, "a")
+    fresh = timing.time_toppra(paths[0], 0.8, "a", engine="toppra")
+    timing.time_toppra(paths[1], 0.8, "b", engine="toppra")
+    timing.time_toppra(paths[1], 0.5, "c", engine="toppra")
+    again = timing.time_toppra(paths[0], 0.8, "a", engine="toppra")
     assert fresh is not None and again is not None
     assert timing._toppra_constraints.cache_info().hits >= 1
     for f in ("times_s", "positions_rad", "velocities_rad_s", "accelerations_rad_s2"):

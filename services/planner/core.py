@@ -23,7 +23,7 @@ from pomona.common import frames
 from pomona.common import ik as ik_lib
 from pomona.common import robot_description as rd
 from pomona.common.messages import JointTrajectory, PlanError, PlanRequest
-from pomona.services.planner import timing
+from pomona.services.planner import timing, topp
 from pomona.services.planner.cartesian import straight_line
 from pomona.services.planner.checker import CheckerConfig, CollisionChecker
 from pomona.services.planner.goals import (
@@ -64,6 +64,7 @@ class PlannerConfig:
     simplify: bool = True  # shorten OMPL paths (shortcuts, pulled taut; off for the thesis baseline)
     direct_first: bool = True  # try the straight joint-space edge before calling OMPL
     timing: str = "optimal"  # optimal (per-edge optimal / TOPP-RA) | trapezoid (thesis baseline)
+    topp_engine: str = "pomona"  # TOPP-RA by services/planner/topp.py, or "toppra" (the package; same result, slower)
     validate: bool = True
     validator_resolution_m: float = 0.004
     checker: CheckerConfig = field(default_factory=CheckerConfig)
@@ -89,6 +90,12 @@ class PlannerConfig:
     line_voxel_m: float | None = 0.005
     line_max_halvings: int = 3
     escape_steps_m: tuple[float, ...] = (0.02, 0.04, 0.07, 0.10)
+
+    def __post_init__(self) -> None:
+        if self.timing not in ("optimal", "trapezoid"):
+            raise ValueError(f"timing: expected 'optimal' or 'trapezoid', got {self.timing!r}")
+        if self.topp_engine not in timing.ENGINES:
+            raise ValueError(f"topp_engine: expected one of {timing.ENGINES}, got {self.topp_engine!r}")
 
 
 class PlanFailure(Exception):  # noqa: N818 (the reply field is "error"; this is the failure)
@@ -147,6 +154,7 @@ class Planner:
         the first plan request does not pay for them (seconds, once per process); returns the seconds."""
         t0 = time.perf_counter()
         ik_lib.warm_up()
+        topp.warm_up()
         home = np.array(rd.NAMED_POSES["home"])
         chk = self.checker(None)
         chk.in_collision(home)
@@ -377,7 +385,7 @@ class Planner:
         if problem.config.timing == "trapezoid" or len(path) == 2:
             return linear
         for dense in (path, _subdivide(path, 4)):  # a spline through a denser polyline hugs it closer
-            traj = timing.time_toppra(dense, s, label)
+            traj = timing.time_toppra(dense, s, label, engine=problem.config.topp_engine)
             if traj is not None and traj.duration_s < linear.duration_s and checker.path_free(traj.positions_rad):
                 return traj
         info["toppra_rejected"] = info.get("toppra_rejected", 0) + 1

@@ -4,6 +4,8 @@
   synchronised trapezoid in the path parameter). Stays exactly on the checked polyline.
 * ``time_toppra``: TOPP-RA on a cubic spline through the waypoints (time-optimal along that curve).
   The spline leaves the polyline between waypoints, so its samples must be re-checked (the caller does).
+  Solved by ``topp`` (numpy, closed-form stage problems) or, with ``engine="toppra"``, by the toppra
+  package: the same parameterisation, ``topp`` in about a tenth of the time (tests compare them).
 * ``time_reversed``: a trajectory played backwards (the retreat along the approach line).
 * ``lower_bound_s``: the time any trajectory between two rest states needs: each joint's own
   time-optimal bang-(coast)-bang move, the slowest joint decides.
@@ -22,6 +24,7 @@ import toppra.algorithm as algo
 import toppra.constraint as constraint
 from pomona.common import robot_description as rd
 from pomona.common.messages import ARM_JOINT_NAMES, JointTrajectory
+from pomona.services.planner import topp
 
 
 def limits(speed_scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -101,18 +104,48 @@ def time_linear(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 
                            np.concatenate(vs), np.concatenate(acs))
 
 
+ENGINES = ("pomona", "toppra")
+
+
 def time_toppra(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 0.02,
-                gridpoints: int = 80, margins: tuple[float, ...] = (0.97, 0.9, 0.8)) -> JointTrajectory | None:
+                gridpoints: int = 80, margins: tuple[float, ...] = (0.97, 0.9, 0.8),
+                engine: str = "pomona") -> JointTrajectory | None:
     """TOPP-RA along a cubic spline through ``path`` (chord-length parameter); None if it fails.
 
     TOPP-RA enforces the limits at its grid points only; between them the spline's curvature can
     exceed them slightly, so the limits are tightened by ``margins`` in turn until the sampled
-    trajectory passes :func:`check_limits` (declared values, and finite differences at ``dt_s``)."""
+    trajectory passes :func:`check_limits` (declared values, and finite differences at ``dt_s``).
+    ``engine``: ``pomona`` (:mod:`topp`) or ``toppra`` (the package)."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine: expected one of {ENGINES}, got {engine!r}")
+    once = _topp_once if engine == "pomona" else _toppra_once
     for m in margins:
-        traj = _toppra_once(path, speed_scale, label, dt_s, gridpoints, m)
+        traj = once(path, speed_scale, label, dt_s, gridpoints, m)
         if traj is not None and not check_limits(traj, speed_scale):
             return traj
     return None
+
+
+def _topp_once(path: np.ndarray, speed_scale: float, label: str, dt_s: float, gridpoints: int,
+               margin: float) -> JointTrajectory | None:
+    """One try of :mod:`topp` at limits tightened by ``margin``, sampled every ``dt_s`` (about)."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    keep = np.concatenate([[True], np.diff(s) > 1e-9])
+    path = path[keep]
+    if len(path) < 2:
+        return None
+    spline, s = topp.spline_through(path)
+    v, a = limits(speed_scale)
+    par = topp.parameterise(spline, np.linspace(0, s[-1], gridpoints), v * margin, a * margin)
+    if par is None:
+        return None
+    T = par.duration_s
+    n = max(2, int(np.ceil(T / dt_s)))
+    t = np.linspace(0.0, T, n + 1)
+    q, qd, qdd = par.sample(t)
+    q[0], q[-1] = path[0], path[-1]
+    qd[0] = qd[-1] = 0.0
+    return JointTrajectory(label, list(ARM_JOINT_NAMES), t, q, qd, qdd)
 
 
 @lru_cache(maxsize=32)
