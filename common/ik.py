@@ -27,6 +27,8 @@ Measured with ``pomona bench ik`` (docs/BENCHMARKS.md, IK section), both backend
 from __future__ import annotations
 
 import copy
+import dataclasses
+import itertools
 import math
 import types
 from collections.abc import Callable, Iterable, Iterator
@@ -187,8 +189,11 @@ def warm_up() -> float:
 
     t0 = time.perf_counter()
     robot = Gen3Lite()
-    IkSolver(robot).solve(IkProblem(robot.fk(robot.named_pose("home")), mode="approach", max_seeds=1),
-                          seeds=[robot.named_pose("home")])
+    solver, home = IkSolver(robot), robot.named_pose("home")
+    problem = IkProblem(robot.fk(home), mode="approach", max_seeds=1)
+    solver.solve(problem, seeds=[home])
+    p = problem.T_base_target[:3, 3]
+    solver.track_line(problem, home, p, p + 0.001, 2, 0.15)
     return time.perf_counter() - t0
 
 
@@ -409,6 +414,61 @@ class IkSolver:
                 if len(out) >= max_solutions:
                     break
         return out
+
+
+    def track_line(self, problem: IkProblem, q_from: object, start_m: object, end_m: object, n_points: int,
+                   max_joint_step_rad: float, max_halvings: int = 0) -> np.ndarray | None:
+        """Joint waypoints that move ``problem.frame`` along the segment ``start_m`` -> ``end_m`` (base_link)
+        with ``problem``'s orientation (its translation is ignored): ``n_points`` evenly spaced points,
+        each solved from the last waypoint (one seed, the problem's tolerances), the first waypoint being
+        ``q_from``. A step that does not converge, or moves a joint by more than ``max_joint_step_rad``,
+        is tracked again as two half steps, first half first, at most ``max_halvings`` times; their
+        waypoints are kept. None where tracking fails.
+
+        Each point is exactly what ``solve(problem.moved_to(point), seeds=[last], rng=None)`` gives; the
+        compiled backend runs the whole line in one call (:func:`ik_kernel.track_line`)."""
+        if not (isinstance(n_points, int) and n_points >= 2):
+            raise IkError(f"n_points: expected an int >= 2, got {n_points!r}")
+        if not (isinstance(max_halvings, int) and 0 <= max_halvings <= 8):
+            raise IkError(f"max_halvings: expected an int in [0, 8], got {max_halvings!r}")
+        fid, given, lo, hi = self._prepare(problem, [q_from])
+        start = frames.as_vector3(start_m, "start_m")
+        d = frames.as_vector3(end_m, "end_m") - start
+        ts = np.linspace(0.0, 1.0, n_points)
+        if self.backend == "python" or problem.frame != TOOL_FRAME:
+            one_seed = dataclasses.replace(problem, max_seeds=1)
+            return self._track_line_python(one_seed, given[0], start, d, ts, max_joint_step_rad, max_halvings)
+        kernel = _kernel()
+        chain = self._chains.get(fid)
+        if chain is None:
+            chain = self._chains[fid] = kernel.chain_for_frame(self.robot.model, fid)
+        out = np.empty(((n_points - 1) * 2 ** max_halvings + 1, 6))
+        n = kernel.track_line(
+            given[0], lo, hi, problem.T_base_target, problem.mode == "approach", problem.position_tol_m,
+            problem.rotation_tol_rad, problem.max_iterations, chain[0], chain[1], chain[2], self.initial_damping,
+            self.max_step_rad, self.stall_window, self.stall_ratio, start, d, ts, float(max_joint_step_rad),
+            max_halvings, _SHOULDER_CENTRE_M, _TOOL_REACH_BOUND_M, out)
+        return out[:n].copy() if n > 0 else None
+
+    def _track_line_python(self, problem: IkProblem, q_from: np.ndarray, start: np.ndarray, d: np.ndarray,
+                           ts: np.ndarray, max_joint_step_rad: float, max_halvings: int) -> np.ndarray | None:
+        """:meth:`track_line` one solve at a time (the reference of the compiled loop)."""
+        qs = [q_from]
+
+        def track(t0: float, t1: float, depth: int) -> bool:
+            r = self.solve(problem.moved_to(start + t1 * d), [qs[-1]], rng=None)
+            if r.success and float(np.max(np.abs(r.q - qs[-1]))) <= max_joint_step_rad:
+                qs.append(r.q)
+                return True
+            if depth >= max_halvings:
+                return False
+            mid = 0.5 * (t0 + t1)
+            return track(t0, mid, depth + 1) and track(mid, t1, depth + 1)
+
+        for t0, t1 in itertools.pairwise(ts.tolist()):
+            if not track(t0, t1, 0):
+                return None
+        return np.array(qs)
 
 
 def solve_ik(problem: IkProblem, robot: Gen3Lite | None = None, seeds: Iterable[object] = (),

@@ -24,7 +24,7 @@ import numpy as np
 import pinocchio as pin
 
 __all__ = ["chain_for_frame", "fk_and_jacobian", "frame_positions", "joint_frames", "joint_placements", "lm_run",
-           "log3", "pose_point"]
+           "log3", "pose_point", "track_line"]
 
 def joint_placements(model: pin.Model) -> np.ndarray:
     """M_joint (nq, 4, 4): each joint's placement in its parent joint's frame, for a serial pinocchio model
@@ -317,3 +317,58 @@ def lm_run(q0, lo, hi, Tt, approach, pos_tol, rot_tol, max_iter, M_joint, n_used
         history[it] = cost
     q_out[:] = q
     return pos, rot, cost, it
+
+
+@numba.njit(cache=True)
+def track_line(q_from, lo, hi, Tt, approach, pos_tol, rot_tol, max_iter, M_joint, n_used, M_frame,
+               initial_damping, max_step, stall_window, stall_ratio, start, d, ts, max_joint_step, max_halvings,
+               reach_centre, reach_bound, q_out):
+    """Track the frame along ``start + t d`` for t in ``ts`` (increasing, from 0): each point solved by
+    :func:`lm_run` from the last waypoint, kept if it converged and no joint moved more than
+    ``max_joint_step``; a step that fails is tracked again in halves, at most ``max_halvings`` times.
+    Points farther than ``reach_bound`` from ``reach_centre`` fail without a run (``IkSolver.solve``'s
+    out-of-reach test). ``Tt``'s rotation is the target's; its translation is overwritten.
+    q_out (capacity, nq) <- the waypoints, q_from first; returns their number, or -1 where tracking fails
+    (``IkSolver.track_line``, which documents the order of the halved steps)."""
+    nq = q_from.shape[0]
+    q_out[0, :] = q_from
+    count = 1
+    T = Tt.copy()
+    q = np.empty(nq)
+    stack_t0 = np.empty(64)
+    stack_t1 = np.empty(64)
+    stack_depth = np.empty(64, dtype=np.int64)
+    for k in range(ts.shape[0] - 1):
+        top = 0
+        stack_t0[0], stack_t1[0], stack_depth[0] = ts[k], ts[k + 1], 0
+        top = 1
+        while top > 0:
+            top -= 1
+            t0, t1, depth = stack_t0[top], stack_t1[top], stack_depth[top]
+            ok = False
+            r2 = 0.0
+            for c in range(3):
+                T[c, 3] = start[c] + t1 * d[c]
+                r2 += (T[c, 3] - reach_centre[c]) ** 2
+            if math.sqrt(r2) <= reach_bound:
+                pos, rot, _cost, _it = lm_run(q_out[count - 1], lo, hi, T, approach, pos_tol, rot_tol, max_iter,
+                                            M_joint, n_used, M_frame, initial_damping, max_step, stall_window,
+                                            stall_ratio, q)
+                if pos <= pos_tol and rot <= rot_tol:
+                    jump = 0.0
+                    for i in range(nq):
+                        jump = max(jump, abs(q[i] - q_out[count - 1, i]))
+                    ok = jump <= max_joint_step
+            if ok:
+                if count >= q_out.shape[0]:
+                    return -1
+                q_out[count, :] = q
+                count += 1
+                continue
+            if depth >= max_halvings or top + 2 > stack_t0.shape[0]:
+                return -1
+            mid = 0.5 * (t0 + t1)
+            stack_t0[top], stack_t1[top], stack_depth[top] = mid, t1, depth + 1  # the second half, after
+            stack_t0[top + 1], stack_t1[top + 1], stack_depth[top + 1] = t0, mid, depth + 1
+            top += 2
+    return count

@@ -155,3 +155,45 @@ def test_an_apple_the_usual_search_plans_keeps_its_plan(scene_1008):
             np.testing.assert_array_equal(sa.positions_rad, sb.positions_rad)
         return
     pytest.fail("no apple of seed 1008 was planned by the usual search")
+
+
+def test_the_compiled_line_tracker_gives_the_one_solve_at_a_time_waypoints(line_case):
+    """``IkSolver.track_line`` in one compiled call against the same line solved point by point with
+    ``IkSolver.solve`` (its reference): the same waypoints to the bit, or both None; with and without
+    halved steps, at the edge of the workspace and inside it, and on random lines."""
+    ik, pre, grasp, sols = line_case
+    solver = ik.solver
+    rng = np.random.default_rng(8)
+    cases = [(q, pre.position_base_m, grasp.position_base_m, pre.approach_base) for q in sols]
+    for _ in range(25):  # random short lines from random reachable starts
+        q = rng.uniform(-1.5, 1.5, 6)
+        T = solver.robot.fk(q)
+        step = rng.normal(0, 0.06, 3)
+        cases.append((q, T[:3, 3], T[:3, 3] + step, T[:3, 2]))
+    n_none = n_halved = 0
+    for q, a, b, axis in cases:
+        problem = ik.problem(IkTarget(b, axis), 1, max_iter=20)
+        n = max(2, int(np.ceil(np.linalg.norm(b - a) / 0.01)) + 1)
+        for h in (0, 3):
+            got = solver.track_line(problem, q, a, b, n, 0.15, h)
+            want = solver._track_line_python(problem, q, a, b - a, np.linspace(0.0, 1.0, n), 0.15, h)
+            assert (got is None) == (want is None)
+            if got is not None:
+                np.testing.assert_array_equal(got, want)
+                n_halved += h > 0 and len(got) > n
+            n_none += got is None
+    assert n_none and n_halved  # both outcomes were exercised
+
+
+def test_the_line_tracker_refuses_bad_arguments(line_case):
+    from pomona.common.ik import IkError
+
+    ik, pre, grasp, sols = line_case
+    problem = ik.problem(grasp, 1)
+    for kw, match in (({"n_points": 1}, "n_points"), ({"max_halvings": 9}, "max_halvings")):
+        args = {"n_points": 11, "max_halvings": 0, **kw}
+        with pytest.raises(IkError, match=match):
+            ik.solver.track_line(problem, sols[0], pre.position_base_m, grasp.position_base_m,
+                                 args["n_points"], 0.15, args["max_halvings"])
+    with pytest.raises(IkError, match="seeds"):
+        ik.solver.track_line(problem, np.full(6, np.nan), pre.position_base_m, grasp.position_base_m, 11, 0.15)
