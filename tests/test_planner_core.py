@@ -139,6 +139,28 @@ def test_validator_point_hits_equal_a_brute_force_test(world):
     assert len(fast) >= 3  # several shapes hit points
 
 
+def test_validator_point_hits_on_trajectory_samples_equal_a_brute_force_test(world):
+    """With ``consecutive`` samples (the blocked KD-tree prefilter), the first colliding sample of every
+    shape is the one found asking sample by sample, on 40 short moves (5 of them hit the canopy), and the
+    brute-force one on three of them (two that hit)."""
+    _, ps = world
+    val = TrajectoryValidator(ps, None)
+    rng = np.random.default_rng(17)
+    lo, hi = rd.lower_limits_rad(), rd.upper_limits_rad()
+    n_hit, brute = 0, {True: 0, False: 0}
+    for _ in range(40):
+        q0 = rng.uniform(lo, hi)
+        traj = timing.time_linear(np.stack([q0, np.clip(q0 + rng.uniform(-0.3, 0.3, 6), lo, hi)]), 0.8, "x")
+        _, qs = val.samples(traj)
+        fast = [h for h in val.hits(qs, consecutive=True) if h[1].endswith("~hard_point")]
+        assert fast == [h for h in val.hits(qs) if h[1].endswith("~hard_point")]
+        n_hit += bool(fast)
+        if brute[bool(fast)] < (2 if fast else 1) and len(qs) > 3 * 8:  # (3-4 s each)
+            brute[bool(fast)] += 1
+            assert fast == _brute_force_point_hits(val, qs)
+    assert n_hit >= 3 and brute == {True: 2, False: 1}
+
+
 @pytest.mark.parametrize("block", [1, 7, 32, 1000])
 def test_blocked_aabb_overlaps_match_the_full_matrix(block):
     """The validator's blocked broad phase returns exactly np.nonzero of the full overlap matrix."""

@@ -19,6 +19,7 @@ from pomona.common import robot_description as rd
 from pomona.common.messages import JointTrajectory
 from pomona.services.planner.scene import PlanningScene
 
+BLOCK = 8  # samples asked about together first by the KD-tree prefilter (TrajectoryValidator._near_points)
 # distance from each joint axis to the farthest robot point beyond it, plus a safety factor
 _REACH_M_PER_RAD = np.array([0.96, 0.93, 0.63, 0.41, 0.37, 0.14])
 
@@ -96,15 +97,20 @@ def batched_link_poses(qs: np.ndarray) -> dict[str, np.ndarray]:
     T = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
     out = {"base_link": T.copy()}
     for k, (j, origin) in enumerate(zip(rd.ARM_JOINTS, _JOINT_ORIGINS, strict=True)):
-        c, s = np.cos(qs[:, k]), np.sin(qs[:, k])
-        Rz = np.zeros((n, 4, 4))
-        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1] = c, -s, s, c
-        Rz[:, 2, 2] = Rz[:, 3, 3] = 1.0
-        T = T @ origin @ Rz
+        c, s = np.cos(qs[:, k])[:, None], np.sin(qs[:, k])[:, None]
+        A = _times_constant(T, origin)  # then the turn about the joint's z axis mixes columns 0 and 1
+        T = A.copy()
+        T[:, :, 0] = A[:, :, 0] * c + A[:, :, 1] * s
+        T[:, :, 1] = A[:, :, 1] * c - A[:, :, 0] * s
         out[j.child] = T
     for name, (parent, Tf) in _FIXED.items():
-        out[name] = out[parent] @ Tf
+        out[name] = _times_constant(out[parent], Tf)
     return out
+
+
+def _times_constant(T: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """T[i] @ M for a stack T (n, 4, 4) and one M (4, 4), as one (4n, 4) x (4, 4) product."""
+    return (T.reshape(-1, 4) @ M).reshape(T.shape)
 
 
 @dataclass(frozen=True)
@@ -135,13 +141,17 @@ def aabb_overlaps(lo: np.ndarray, hi: np.ndarray, prim_lo: np.ndarray, prim_hi: 
                   prim_ok: np.ndarray | None = None, block: int = 32) -> tuple[np.ndarray, np.ndarray]:
     """(sample i, primitive k) for every overlap of the boxes ``lo[i]..hi[i]`` (n, 3) with
     ``prim_lo[k]..prim_hi[k]`` (m, 3), in row-major order (by i, then k), as ``np.nonzero`` of the full
-    n x m overlap matrix gives them. Blocks of ``block`` consecutive samples are tested first with their
-    union box, so only primitives near a block are tested sample by sample. ``prim_ok`` (m,) masks out
-    primitives."""
+    n x m overlap matrix gives them. The union of all the boxes is tested first, then blocks of ``block``
+    consecutive samples with their union box, so only primitives near a block are tested sample by
+    sample. ``prim_ok`` (m,) masks out primitives."""
     n, m = lo.shape[0], prim_lo.shape[0]
     if n == 0 or m == 0:
         return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
     keep = np.arange(m) if prim_ok is None else np.nonzero(prim_ok)[0]
+    # first the union of all the boxes (most shapes sweep nowhere near most primitives)
+    keep = keep[_overlap_matrix(lo.min(axis=0)[None], hi.max(axis=0)[None], prim_lo[keep], prim_hi[keep])[0]]
+    if not len(keep):
+        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
     nb = -(-n // block)
     pad = nb * block - n
     lo_b = np.concatenate([lo, np.repeat(lo[-1:], pad, axis=0)]).reshape(nb, block, 3).min(axis=1)
@@ -219,12 +229,16 @@ class TrajectoryValidator:
         qs = np.stack([np.interp(u, u_pts[keep], P[keep, j]) for j in range(P.shape[1])], axis=1)
         return np.interp(u, u_pts[keep], t[keep]), qs
 
-    def hits(self, qs: np.ndarray) -> list[tuple[int, str]]:
-        """(sample index, what) for every colliding sample found (one per shape and obstacle kind)."""
+    def hits(self, qs: np.ndarray, consecutive: bool = False) -> list[tuple[int, str]]:
+        """(sample index, what) for every colliding sample found (one per shape and obstacle kind).
+
+        ``consecutive``: ``qs`` are :meth:`samples` of one trajectory (no robot point moves more than
+        ``resolution_m`` from one to the next), which lets the KD-tree prefilter ask about blocks of
+        them first (``_near_points``); any other ``qs`` are asked about one by one."""
         poses = batched_link_poses(qs)
         found: list[tuple[int, str]] = []
         for sh in self.shapes:
-            T = poses[sh.link] @ sh.T_local
+            T = _times_constant(poses[sh.link], sh.T_local)
             c, R = T[:, :3, 3], T[:, :3, :3]
             if sh.kind == "capsule":
                 r, h = sh.size
@@ -237,16 +251,20 @@ class TrajectoryValidator:
                 bound = float(sh.size[0])
                 ext = np.full((len(qs), 3), bound)
             if self.tree is not None:
-                # prefilter with covering spheres (capsule: spheres along the axis), in one KD-tree call
-                if sh.kind == "capsule":
+                # prefilter: the samples with a hard point within the shape's bounding sphere
+                # (_near_points), then (a capsule) of those, the ones with a point within its covering
+                # spheres along the axis, in one KD-tree call. A point inside the shape is in both, so
+                # the exact test below sees every sample that has one (the covering spheres may reach
+                # past the bounding sphere; what they add there lies outside the shape)
+                flagged = self._near_points(c, bound, BLOCK if consecutive else 1)
+                if sh.kind == "capsule" and len(flagged):
                     m = int(np.ceil(2 * h / r)) + 1
                     f = np.linspace(0.0, 1.0, m)
-                    centres = a[:, None, :] + f[None, :, None] * (b - a)[:, None, :]
+                    af, bf = a[flagged], b[flagged]
+                    centres = af[:, None, :] + f[None, :, None] * (bf - af)[:, None, :]
                     rad = float(np.hypot(r, h / max(m - 1, 1)))
-                else:
-                    centres, rad = c[:, None, :], bound
-                dist, _ = self.tree.query(centres.reshape(-1, 3), distance_upper_bound=rad)
-                flagged = np.nonzero(np.any(dist.reshape(len(qs), -1) <= rad, axis=1))[0]
+                    dist, _ = self.tree.query(centres.reshape(-1, 3), distance_upper_bound=rad)
+                    flagged = flagged[np.any(dist.reshape(len(flagged), -1) <= rad, axis=1)]
                 ends = (a, b) if sh.kind == "capsule" else (c, c)
                 first = self._first_point_hit(sh, flagged, c, R, *ends, bound)
                 if first is not None:
@@ -262,6 +280,32 @@ class TrajectoryValidator:
                     found.append((int(i), f"{sh.link}~{self.prims[k][0]}"))
                     break
         return found
+
+    def _near_points(self, c: np.ndarray, radius_m: float, block: int = BLOCK) -> np.ndarray:
+        """Indices of the samples whose centre ``c[i]`` has a hard point within ``radius_m``, in order.
+
+        Consecutive samples are at most ``resolution_m`` apart for every robot point (``samples``), so a
+        block of ``block`` samples is first asked about once, at its middle sample, with the radius grown
+        by the farthest of its samples' distance bound; only the samples of blocks with a point that near
+        are asked about one by one. Both levels are KD-tree calls; the result is what asking every
+        sample gives."""
+        if self.tree is None:
+            return np.zeros(0, dtype=np.intp)
+        n = len(c)
+        if n <= block or block <= 1:
+            dist, _ = self.tree.query(c, distance_upper_bound=radius_m)
+            return np.nonzero(dist <= radius_m)[0]
+        starts = np.arange(0, n, block)
+        mids = np.minimum(starts + block // 2, n - 1)
+        reach = radius_m + (block // 2) * self.resolution_m * (1 + 1e-9)
+        dist, _ = self.tree.query(c[mids], distance_upper_bound=reach)
+        near = starts[dist <= reach]
+        if not len(near):
+            return near
+        cand = (near[:, None] + np.arange(block)[None, :]).ravel()
+        cand = cand[cand < n]
+        dist, _ = self.tree.query(c[cand], distance_upper_bound=radius_m)
+        return cand[dist <= radius_m]
 
     def _first_point_hit(self, sh: _Shape, flagged: np.ndarray, c: np.ndarray, R: np.ndarray,
                          a: np.ndarray, b: np.ndarray, bound: float) -> int | None:
@@ -300,7 +344,7 @@ class TrajectoryValidator:
         bad = np.nonzero(np.any((qs < lo - 1e-9) | (qs > hi + 1e-9), axis=1))[0]
         if len(bad):
             return ValidationResult(False, len(ts), float(ts[bad[0]]), "joint_limit")
-        h = self.hits(qs)
+        h = self.hits(qs, consecutive=True)
         if h:
             i, what = min(h)
             return ValidationResult(False, len(ts), float(ts[i]), what)
