@@ -265,8 +265,8 @@ class TrajectoryValidator:
                     rad = float(np.hypot(r, h / max(m - 1, 1)))
                     dist, _ = self.tree.query(centres.reshape(-1, 3), distance_upper_bound=rad)
                     flagged = flagged[np.any(dist.reshape(len(flagged), -1) <= rad, axis=1)]
-                ends = (a, b) if sh.kind == "capsule" else (c, c)
-                first = self._first_point_hit(sh, flagged, c, R, *ends, bound)
+                end_a, end_b = (a, b) if sh.kind == "capsule" else (c, c)
+                first = self._first_point_hit(sh, flagged, c, R, end_a, end_b, bound)
                 if first is not None:
                     found.append((first, f"{sh.link}~hard_point"))
             if not len(self.prims):
