@@ -47,7 +47,7 @@ def test_the_parameterisation_is_toppras_on_random_paths():
             # velocity limit it leaves u a little off zero (seen: 1.1e-3 of the largest acceleration)
             tol = (1e-3 if order < 2 else 3e-3) * (np.abs(want).max() + 1e-9)
             np.testing.assert_allclose(mine, want, atol=tol, rtol=0, err_msg=f"derivative {order}")
-    assert worst < 1e-4, worst  # seen: 9e-6 (toppra's LPs carry a 1e-9 cost on u)
+    assert worst < 1e-4, worst  # seen: 1.1e-5 (toppra's LPs carry a 1e-9 cost on u)
 
 
 def test_limits_hold_at_the_gridpoints_and_the_motion_is_rest_to_rest():
