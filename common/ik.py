@@ -274,6 +274,13 @@ class IkSolver:
     def _converged(self, ev: _Eval | _Outcome, problem: IkProblem) -> bool:
         return ev.pos_err <= problem.position_tol_m and ev.rot_err <= problem.rotation_tol_rad
 
+    def _chain(self, fid: int) -> tuple[np.ndarray, int, np.ndarray]:
+        """The compiled loop's chain for frame ``fid`` (:func:`ik_kernel.chain_for_frame`), built once."""
+        chain = self._chains.get(fid)
+        if chain is None:
+            chain = self._chains[fid] = _kernel().chain_for_frame(self.robot.model, fid)
+        return chain
+
     def _solve_from(self, q0: np.ndarray, problem: IkProblem, fid: int, lo: np.ndarray, hi: np.ndarray
                     ) -> tuple[_Outcome, int]:
         """One seed's run: the final configuration and its errors, and the iterations taken."""
@@ -281,9 +288,7 @@ class IkSolver:
             ev, it = self._solve_python(q0, problem, fid, lo, hi)
             return _Outcome(ev.q, ev.pos_err, ev.rot_err, ev.cost), it
         kernel = _kernel()
-        chain = self._chains.get(fid)
-        if chain is None:
-            chain = self._chains[fid] = kernel.chain_for_frame(self.robot.model, fid)
+        chain = self._chain(fid)
         q = np.empty(6)
         pos, rot, cost, it = kernel.lm_run(
             np.asarray(q0, dtype=np.float64), lo, hi, problem.T_base_target, problem.mode == "approach",
@@ -439,9 +444,7 @@ class IkSolver:
             one_seed = dataclasses.replace(problem, max_seeds=1)
             return self._track_line_python(one_seed, given[0], start, d, ts, max_joint_step_rad, max_halvings)
         kernel = _kernel()
-        chain = self._chains.get(fid)
-        if chain is None:
-            chain = self._chains[fid] = kernel.chain_for_frame(self.robot.model, fid)
+        chain = self._chain(fid)
         out = np.empty(((n_points - 1) * 2 ** max_halvings + 1, 6))
         n = kernel.track_line(
             given[0], lo, hi, problem.T_base_target, problem.mode == "approach", problem.position_tol_m,

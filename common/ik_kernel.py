@@ -339,7 +339,6 @@ def track_line(q_from, lo, hi, Tt, approach, pos_tol, rot_tol, max_iter, M_joint
     stack_t1 = np.empty(64)
     stack_depth = np.empty(64, dtype=np.int64)
     for k in range(ts.shape[0] - 1):
-        top = 0
         stack_t0[0], stack_t1[0], stack_depth[0] = ts[k], ts[k + 1], 0
         top = 1
         while top > 0:

@@ -14,14 +14,13 @@ The output is an ordinary checkpoint; its ``info`` names both inputs (path and s
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import torch
-from pomona.services.perception.infer import CHECKPOINT_FORMAT, load_checkpoint, sha256_file
+from pomona.services.perception.infer import load_checkpoint, sha256_file
 from pomona.services.perception.model import PomonaSegNet, build_model
-from pomona.services.perception.train import load_init_weights
+from pomona.services.perception.train import load_init_weights, write_checkpoint
 
 
 class SoupError(ValueError):
@@ -86,12 +85,6 @@ def main(argv: list[str]) -> int:
     info = {"soup": {"a": str(args.a), "a_sha256": sha256_file(args.a), "b": str(args.b),
                      "b_sha256": sha256_file(args.b), "weight_b": args.weight}}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({
-        "format": CHECKPOINT_FORMAT,
-        "config": model.config.to_dict(),
-        "state_dict": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
-        "train": ckpt_b.get("train", "{}"),
-        "info": json.dumps(info),
-    }, args.out)
+    write_checkpoint(args.out, model, ckpt_b.get("train", "{}"), info)
     print(f"wrote {args.out} = {1 - args.weight:g} x {args.a} + {args.weight:g} x {args.b}")
     return 0

@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import os
@@ -276,12 +277,18 @@ def evaluate_model(model: PomonaSegNet, samples: Sequence[LabeledSample], thresh
 
 
 def save_checkpoint(path: Path, model: PomonaSegNet, cfg: TrainConfig, extra: dict) -> None:
+    write_checkpoint(path, model, json.dumps(cfg.to_dict()), extra)
+
+
+def write_checkpoint(path: Path, model: PomonaSegNet, train_json: str, extra: dict) -> None:
+    """A ``CHECKPOINT_FORMAT`` file: the model's configuration and weights (on the CPU), the training
+    configuration as JSON text, and ``extra`` as JSON."""
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     torch.save({
         "format": CHECKPOINT_FORMAT,
         "config": model.config.to_dict(),
         "state_dict": state,
-        "train": json.dumps(cfg.to_dict()),
+        "train": train_json,
         "info": json.dumps(extra),
     }, path)
 
@@ -355,8 +362,6 @@ class WeightAverage:
     def __init__(self, model: nn.Module, decay: float) -> None:
         if not 0.0 <= decay < 1.0:
             raise ValueError(f"ema decay: expected a number in [0, 1), got {decay!r}")
-        import copy
-
         self.decay = decay
         self.model = copy.deepcopy(model)
         for p in self.model.parameters():

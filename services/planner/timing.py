@@ -16,6 +16,7 @@ acceleration scaling factors, both 0.8 in the thesis).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import lru_cache
 
 import numpy as np
@@ -126,12 +127,30 @@ def time_toppra(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 
     return None
 
 
+def _distinct_waypoints(path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``path`` without waypoints within 1e-9 of the one before (a spline needs an increasing
+    parameter), and the chord-length parameter s of the kept ones."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    keep = np.concatenate([[True], np.diff(s) > 1e-9])
+    return path[keep], s[keep]
+
+
+def _sampled(label: str, path: np.ndarray, duration_s: float, dt_s: float,
+             evaluate: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]) -> JointTrajectory:
+    """A rest-to-rest trajectory sampled about every ``dt_s`` from ``evaluate(t) -> (q, qd, qdd)``, its
+    ends pinned to the path's and at rest."""
+    n = max(2, int(np.ceil(duration_s / dt_s)))
+    t = np.linspace(0.0, duration_s, n + 1)
+    q, qd, qdd = evaluate(t)
+    q[0], q[-1] = path[0], path[-1]
+    qd[0] = qd[-1] = 0.0
+    return JointTrajectory(label, list(ARM_JOINT_NAMES), t, q, qd, qdd)
+
+
 def _topp_once(path: np.ndarray, speed_scale: float, label: str, dt_s: float, gridpoints: int,
                margin: float) -> JointTrajectory | None:
     """One try of :mod:`topp` at limits tightened by ``margin``, sampled every ``dt_s`` (about)."""
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-    keep = np.concatenate([[True], np.diff(s) > 1e-9])
-    path = path[keep]
+    path, _ = _distinct_waypoints(path)
     if len(path) < 2:
         return None
     spline, s = topp.spline_through(path)
@@ -139,13 +158,7 @@ def _topp_once(path: np.ndarray, speed_scale: float, label: str, dt_s: float, gr
     par = topp.parameterise(spline, np.linspace(0, s[-1], gridpoints), v * margin, a * margin)
     if par is None:
         return None
-    T = par.duration_s
-    n = max(2, int(np.ceil(T / dt_s)))
-    t = np.linspace(0.0, T, n + 1)
-    q, qd, qdd = par.sample(t)
-    q[0], q[-1] = path[0], path[-1]
-    qd[0] = qd[-1] = 0.0
-    return JointTrajectory(label, list(ARM_JOINT_NAMES), t, q, qd, qdd)
+    return _sampled(label, path, par.duration_s, dt_s, par.sample)
 
 
 @lru_cache(maxsize=32)
@@ -160,9 +173,7 @@ def _toppra_constraints(speed_scale: float, margin: float) -> tuple[constraint.C
 def _toppra_once(path: np.ndarray, speed_scale: float, label: str, dt_s: float, gridpoints: int,
                  margin: float) -> JointTrajectory | None:
     ta.setup_logging("ERROR")
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-    keep = np.concatenate([[True], np.diff(s) > 1e-9])
-    path, s = path[keep], s[keep]
+    path, s = _distinct_waypoints(path)
     if len(path) < 2:
         return None
     spline = ta.SplineInterpolator(s, path, bc_type="clamped")
@@ -171,14 +182,7 @@ def _toppra_once(path: np.ndarray, speed_scale: float, label: str, dt_s: float, 
     jt = inst.compute_trajectory(0.0, 0.0)
     if jt is None:
         return None
-    T = float(jt.duration)
-    n = max(2, int(np.ceil(T / dt_s)))
-    t = np.linspace(0.0, T, n + 1)
-    q = jt(t)
-    q[0], q[-1] = path[0], path[-1]
-    qd = jt(t, 1)
-    qd[0] = qd[-1] = 0.0
-    return JointTrajectory(label, list(ARM_JOINT_NAMES), t, q, qd, jt(t, 2))
+    return _sampled(label, path, float(jt.duration), dt_s, lambda t: (jt(t), jt(t, 1), jt(t, 2)))
 
 
 def time_reversed(traj: JointTrajectory, label: str) -> JointTrajectory:

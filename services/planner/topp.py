@@ -141,7 +141,7 @@ def parameterise(path: CubicSpline, gridpoints: np.ndarray, v_max: np.ndarray, a
     ok = (den > TINY) & np.isfinite(gamma)
     P = np.where(ok, 1.0 / np.where(ok, den, 1.0), 0.0)
     Q = np.where(ok, -2 * d[:, None] * np.where(ok, gamma, 0.0) * P, np.inf)  # P = 0 there: no bound
-    x = _sweep(k_static, P, Q, np.where(np.isfinite(alpha), alpha, np.inf), np.where(np.isfinite(alpha), beta, 0.0), d)
+    x = _sweep(k_static, P, Q, alpha, beta, d)  # (rows with no u: alpha = inf, beta = 0, from _row_bounds)
     speed = np.sqrt(x)
     pair = speed[:-1] + speed[1:]
     if np.any(pair <= 0):
