@@ -5,7 +5,7 @@
 * ``time_toppra``: TOPP-RA on a cubic spline through the waypoints (time-optimal along that curve).
   The spline leaves the polyline between waypoints, so its samples must be re-checked (the caller does).
   Solved by ``topp`` (numpy, closed-form stage problems) or, with ``engine="toppra"``, by the toppra
-  package: the same parameterisation, ``topp`` in about a tenth of the time (tests compare them).
+  package: the same parameterisation (tests compare them), ``topp`` faster (docs/BENCHMARKS.md, Planner).
 * ``time_reversed``: a trajectory played backwards (the retreat along the approach line).
 * ``lower_bound_s``: the time any trajectory between two rest states needs: each joint's own
   time-optimal bang-(coast)-bang move, the slowest joint decides.

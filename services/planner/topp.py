@@ -3,8 +3,8 @@ acceleration box limits only, in plain numpy.
 
 It solves the problem that ``toppra.algo.TOPPRA`` solves with ``JointVelocityConstraint``,
 ``JointAccelerationConstraint`` (its default *interpolation* discretisation) and ``ParametrizeConstAccel``,
-and gives the same parameterisation (``tests/test_planner_topp.py`` compares the two), in about a tenth
-of the time: with only box limits, every stage's linear programme in (x, u) can be solved in closed form.
+and gives the same parameterisation (``tests/test_planner_topp.py`` compares the two), faster: with
+only box limits, every stage's linear programme in (x, u) can be solved in closed form.
 
 The problem, on a geometric path q(s) with gridpoints s_0 < ... < s_N:
 * x_i = sdot^2 at s_i, u_i = sddot on [s_i, s_{i+1}], x_{i+1} = x_i + 2 d_i u_i with d_i = s_{i+1} - s_i;
