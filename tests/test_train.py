@@ -98,17 +98,17 @@ def test_tiny_training_run_learns_and_writes_outputs(tmp_path):
     assert seg.infer(samples[0].rgb).class_map.shape == (96, 128)
 
 
-def test_instance_blocks_start_as_identity_from_smaller_weights():
-    """Weights without the instance heads' blocks load into a model with them and give the same outputs."""
+def test_new_blocks_start_as_identity_from_smaller_weights():
+    """Weights without the instance or context blocks load into a model with them: the same outputs."""
     import torch
 
     torch.manual_seed(0)
     small = build_model(ModelConfig()).eval()
     for p in small.parameters():  # move every BN off its default so the copy is really tested
         p.data.add_(0.05 * torch.randn_like(p))
-    big = build_model(ModelConfig(inst_blocks=2)).eval()
+    big = build_model(ModelConfig(inst_blocks=2, ctx_blocks=2)).eval()
     new = load_init_weights(big, small)
-    assert new and all(k.startswith("inst_blocks.") for k in new)
+    assert {k.split(".")[0] for k in new} == {"inst_blocks", "ctx_blocks"}
     x = torch.randn(1, 3, 64, 96)
     with torch.no_grad():
         a, b = small(x), big(x)
@@ -120,6 +120,10 @@ def test_instance_blocks_start_as_identity_from_smaller_weights():
     with torch.no_grad():
         assert not torch.equal(big(x)["offset"], a["offset"])
         assert torch.equal(big(x)["semantic"], a["semantic"])  # the semantic path does not see them
+    for blk in big.ctx_blocks:
+        blk.bn2.weight.data.fill_(0.5)
+    with torch.no_grad():
+        assert not torch.equal(big(x)["semantic"], a["semantic"])  # context blocks feed every head
 
 
 def test_init_weights_that_do_not_fit_are_refused():

@@ -46,6 +46,7 @@ class ModelConfig:
     blocks8: int = 2
     blocks16: int = 4
     inst_blocks: int = 0  # residual blocks at 1/4 resolution feeding only the centre and offset heads
+    ctx_blocks: int = 0  # more residual blocks at 1/16 after stage16 (context for every head), dilated 2, 4, 8
     n_classes: int = N_CLASSES
 
     def to_dict(self) -> dict[str, int]:
@@ -108,6 +109,15 @@ class Fuse(nn.Module):
         return self.pw(self.dw(nnf.relu(up + skip, inplace=True)))
 
 
+def _identity_blocks(c: int, n: int) -> list[DSBlock]:
+    """``n`` residual blocks dilated 2, 4, 8, ... whose last BN starts at zero, so each is the identity
+    on its (non-negative, post-ReLU) input until it trains."""
+    blocks = [DSBlock(c, dilation=2 ** (i + 1)) for i in range(n)]
+    for block in blocks:
+        nn.init.zeros_(block.bn2.weight)
+    return blocks
+
+
 class PomonaSegNet(nn.Module):
     def __init__(self, config: ModelConfig | None = None) -> None:
         super().__init__()
@@ -121,6 +131,9 @@ class PomonaSegNet(nn.Module):
         self.stage8 = nn.Sequential(*[DSBlock(c.c8) for _ in range(c.blocks8)])
         self.down16 = Down(c.c8, c.c16)
         self.stage16 = nn.Sequential(*[DSBlock(c.c16, dilation=1 + i) for i in range(c.blocks16)])
+        # context blocks start as the identity too (see inst_blocks below): a wider view at 1/16, where a
+        # block costs little, added to trained weights without changing what they compute
+        self.ctx_blocks = nn.Sequential(*_identity_blocks(c.c16, c.ctx_blocks))
         self.fuse8 = Fuse(c.c16, c.c8)
         self.fuse4 = Fuse(c.c8, c.c4)
         self.fuse2 = Fuse(c.c4, c.c2)
@@ -131,10 +144,7 @@ class PomonaSegNet(nn.Module):
         # the instance heads' own blocks, dilated 2, 4, 8, ...: an offset must point up to an apple's
         # radius (100+ px when close) to its centre; their last BN starts at zero, so each block starts
         # as the identity and weights trained without them load unchanged (train.load_init_weights)
-        blocks = [DSBlock(c.c4, dilation=2 ** (i + 1)) for i in range(c.inst_blocks)]
-        for block in blocks:
-            nn.init.zeros_(block.bn2.weight)
-        self.inst_blocks = nn.Sequential(*blocks)
+        self.inst_blocks = nn.Sequential(*_identity_blocks(c.c4, c.inst_blocks))
         self.inst = _conv_bn(c.c4, c.c4, 3, groups=c.c4)
         self.heat_head = nn.Conv2d(c.c4, 1, 1)
         self.offset_head = nn.Conv2d(c.c4, 2, 1)
@@ -146,7 +156,7 @@ class PomonaSegNet(nn.Module):
         f2 = self.stem(raw2)
         f4 = self.stage4(self.down4(f2))
         f8 = self.stage8(self.down8(f4))
-        f16 = self.stage16(self.down16(f8))
+        f16 = self.ctx_blocks(self.stage16(self.down16(f8)))
         d8 = self.fuse8(f16, f8)
         d4 = self.fuse4(d8, f4)
         d2 = self.fuse2(d4, f2)

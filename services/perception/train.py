@@ -350,7 +350,7 @@ def make_optimizer(model: PomonaSegNet, cfg: TrainConfig) -> torch.optim.Optimiz
     raise ValueError(f"optimizer: expected 'sgd' or 'adamw', got {cfg.optimizer!r}")
 
 
-INIT_NEW_PREFIXES = ("inst_blocks.",)
+INIT_NEW_PREFIXES = ("inst_blocks.", "ctx_blocks.")
 """Layers that weights from a smaller configuration may lack: they start as built (the identity)."""
 
 
