@@ -110,6 +110,11 @@ class Message:
     # an event (an FSM transition, an attempt record, a trajectory) and is never dropped: its
     # publisher waits for room (zenoh congestion control BLOCK). See transport.TypedPublisher.
     DROP_WHEN_CONGESTED: ClassVar[bool] = False
+    # Which of zenoh's transmit queues the message waits in (one of TRAFFIC_CLASSES); a queue is
+    # sent only when every more urgent one is empty. "control" overtakes everything (heartbeats,
+    # stop), "bulk" waits for everything (camera frames). Most messages are "normal", and they
+    # keep their order among themselves. See transport.priority_for.
+    TRAFFIC: ClassVar[str] = "normal"
 
     def __eq__(self, other: object) -> bool:
         if type(self) is not type(other):
@@ -132,6 +137,9 @@ M = TypeVar("M", bound=Message)
 SCHEMAS: dict[str, type[Message]] = {}
 
 
+TRAFFIC_CLASSES = ("control", "normal", "bulk")  # most urgent first (Message.TRAFFIC)
+
+
 @typing.dataclass_transform(eq_default=False)
 def register(cls: type[M]) -> type[M]:
     """Class decorator: make ``cls`` a dataclass and register it by its ``SCHEMA`` name."""
@@ -139,6 +147,8 @@ def register(cls: type[M]) -> type[M]:
         raise TypeError(f"{cls.__name__} needs a SCHEMA name")
     if cls.SCHEMA in SCHEMAS:
         raise TypeError(f"schema name {cls.SCHEMA!r} is used twice")
+    if cls.TRAFFIC not in TRAFFIC_CLASSES:
+        raise TypeError(f"{cls.__name__}.TRAFFIC: expected one of {TRAFFIC_CLASSES}, got {cls.TRAFFIC!r}")
     dc = dataclass(eq=False)(cls)
     SCHEMAS[cls.SCHEMA] = dc
     return dc

@@ -98,6 +98,7 @@ class RgbdFrame(Message):
 
     SCHEMA = "RgbdFrame"
     DROP_WHEN_CONGESTED = True  # a stream: only the newest matters
+    TRAFFIC = "bulk"  # 0.1-1.5 MB each: it must not hold up heartbeats, stops or events on a slow link
     stamp_ns: int
     seq: int
     frame_id: str  # "camera_color_optical_frame"
@@ -228,6 +229,7 @@ class Heartbeat(Message):
 
     SCHEMA = "Heartbeat"
     DROP_WHEN_CONGESTED = True  # a stream: only the newest matters
+    TRAFFIC = "control"  # the arm stops when they stop arriving: they never queue behind frames
     sender: str
     stamp_ns: int
     request_id: str = ""
@@ -259,12 +261,14 @@ class GripperReply(Message):
 @register
 class StopRequest(Message):
     SCHEMA = "StopRequest"
+    TRAFFIC = "control"
     reason: str = ""
 
 
 @register
 class StopReply(Message):
     SCHEMA = "StopReply"
+    TRAFFIC = "control"
     stopped: bool
     message: str = ""
 

@@ -254,16 +254,34 @@ def congestion_control_for(msg_type: type[Message]) -> zenoh.CongestionControl:
     return zenoh.CongestionControl.DROP if msg_type.DROP_WHEN_CONGESTED else zenoh.CongestionControl.BLOCK
 
 
+_PRIORITY_OF_TRAFFIC = {
+    "control": zenoh.Priority.INTERACTIVE_HIGH,
+    "normal": zenoh.Priority.DATA,  # zenoh's default
+    "bulk": zenoh.Priority.DATA_LOW,
+}
+
+
+def priority_for(msg_type: type[Message]) -> zenoh.Priority:
+    """zenoh priority of a message type's traffic class (``Message.TRAFFIC``).
+
+    Each priority has its own transmit queue, and a queue is sent only when the more urgent ones are
+    empty. So a heartbeat or a stop ("control") overtakes camera frames ("bulk") that are already
+    queued on a congested link, where before it waited behind them. Messages of one class keep their
+    order; the classes do not keep order with each other. A query travels in its request's class,
+    and so do its replies."""
+    return _PRIORITY_OF_TRAFFIC[msg_type.TRAFFIC]
+
+
 class TypedPublisher(Generic[M]):
-    """Publishes one message type on one key; the congestion control follows the type
-    (:func:`congestion_control_for`)."""
+    """Publishes one message type on one key; the congestion control and the priority follow the
+    type (:func:`congestion_control_for`, :func:`priority_for`)."""
 
     def __init__(self, session: zenoh.Session, key: str, msg_type: type[M], *, compress_images: bool = False,
                  express: bool = False) -> None:
         self.key = key
         self.msg_type = msg_type
         self.compress_images = compress_images
-        self._pub = session.declare_publisher(key, express=express,
+        self._pub = session.declare_publisher(key, express=express, priority=priority_for(msg_type),
                                               congestion_control=congestion_control_for(msg_type))
 
     def _check(self, msg: M) -> None:
@@ -305,7 +323,7 @@ class LatchedPublisher(TypedPublisher[M]):
             payload = self._last_bytes
         with q:
             if payload is not None:
-                q.reply(self.key, payload)
+                q.reply(self.key, payload, priority=priority_for(self.msg_type))
 
     @property
     def last(self) -> M | None:
@@ -329,7 +347,7 @@ def fetch_latest(session: zenoh.Session, key: str, msg_type: type[M], timeout_s:
 
     Raises ``MessageError`` when the answer does not decode as ``msg_type``.
     """
-    for reply in session.get(key, timeout=timeout_s):
+    for reply in session.get(key, timeout=timeout_s, priority=priority_for(msg_type)):
         if reply.ok is not None:
             return decode(reply.ok.payload.to_bytes(), msg_type)
     return None
@@ -438,7 +456,7 @@ def query(session: zenoh.Session, key: str, request: Message, reply_type: type[R
     the service answers with an ErrorReply, and ``MessageError`` for a malformed reply.
     ``timeout_s`` must cover the handler's work (e.g. a whole trajectory for ``arm/execute``).
     """
-    replies = session.get(key, payload=request.encode(), timeout=timeout_s)
+    replies = session.get(key, payload=request.encode(), timeout=timeout_s, priority=priority_for(type(request)))
     for reply in replies:
         if reply.ok is None:
             raw = reply.err.payload.to_bytes() if reply.err is not None else b""
@@ -457,26 +475,31 @@ def query(session: zenoh.Session, key: str, request: Message, reply_type: type[R
 
 
 def _answer(q: zenoh.Query, key: str, request_type: type[M], handler: Callable[[M], Message]) -> None:
-    """Decode, handle and reply to one query. Does not drop ``q``: the caller does."""
+    """Decode, handle and reply to one query (in the request's traffic class, :func:`priority_for`).
+    Does not drop ``q``: the caller does."""
+    priority = priority_for(request_type)
+
+    def error(code: str, message: str) -> None:
+        q.reply(key, ErrorReply(code, message, request_type.SCHEMA).encode(), priority=priority)
+
     raw = q.payload.to_bytes() if q.payload is not None else b""
     try:
         req = decode(raw, request_type)
     except MessageError as exc:
-        q.reply(key, ErrorReply("bad_request", str(exc), request_type.SCHEMA).encode())
+        error("bad_request", str(exc))
         return
     try:
         rep = handler(req)
     except ServiceError as exc:
-        q.reply(key, ErrorReply(exc.code, str(exc), request_type.SCHEMA).encode())
+        error(exc.code, str(exc))
         return
     except Exception as exc:  # a bug in the handler: tell the caller, then let it propagate
-        q.reply(key, ErrorReply("internal", f"{type(exc).__name__}: {exc}", request_type.SCHEMA).encode())
+        error("internal", f"{type(exc).__name__}: {exc}")
         raise
     if not isinstance(rep, Message):
-        q.reply(key, ErrorReply("internal", f"handler returned {type(rep).__name__}, not a Message",
-                                request_type.SCHEMA).encode())
+        error("internal", f"handler returned {type(rep).__name__}, not a Message")
         raise TypeError(f"handler of {key} returned {type(rep).__name__}, not a Message")
-    q.reply(key, rep.encode())
+    q.reply(key, rep.encode(), priority=priority)
 
 
 class WorkerQueryable(Generic[M]):
@@ -517,7 +540,8 @@ class WorkerQueryable(Generic[M]):
             code, why = ("unavailable", "service stopping") if self._closed.is_set() else (
                 "busy", "too many requests in progress")
             with q:
-                q.reply(self.key, ErrorReply(code, why, self.request_type.SCHEMA).encode())
+                q.reply(self.key, ErrorReply(code, why, self.request_type.SCHEMA).encode(),
+                        priority=priority_for(self.request_type))
             return
         self._pending.put(q)
 
@@ -528,8 +552,8 @@ class WorkerQueryable(Generic[M]):
                 return
             try:
                 if self._closed.is_set():
-                    q.reply(self.key, ErrorReply("unavailable", "service stopping",
-                                                 self.request_type.SCHEMA).encode())
+                    q.reply(self.key, ErrorReply("unavailable", "service stopping", self.request_type.SCHEMA).encode(),
+                            priority=priority_for(self.request_type))
                 else:
                     _answer(q, self.key, self.request_type, self._handler)
                 self.handled += 1

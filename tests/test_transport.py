@@ -17,13 +17,14 @@ import numpy as np
 import pytest
 import zenoh
 from pomona.common import transport
-from pomona.common.codec import SCHEMAS
+from pomona.common.codec import SCHEMAS, Message, register
 from pomona.common.keys import KeySpace
 from pomona.common.messages import (
     CameraIntrinsics,
     ErrorReply,
     FsmState,
     HarvestAttempt,
+    Heartbeat,
     RgbdFrame,
     StopReply,
     StopRequest,
@@ -264,6 +265,98 @@ def test_the_burst_does_congest_the_link(pair, monkeypatch: pytest.MonkeyPatch) 
     monkeypatch.setattr(transport, "congestion_control_for", lambda _t: zenoh.CongestionControl.DROP)
     got = _burst(a, b, ks)
     assert len(got) < 40
+
+
+def test_traffic_classes_and_their_priorities() -> None:
+    by_class = {t: {n for n, cls in SCHEMAS.items() if t == cls.TRAFFIC} for t in ("control", "bulk")}
+    assert by_class == {"control": {"Heartbeat", "StopRequest", "StopReply"}, "bulk": {"RgbdFrame"}}
+    assert transport.priority_for(Heartbeat) == zenoh.Priority.INTERACTIVE_HIGH
+    assert transport.priority_for(FsmState) == zenoh.Priority.DATA  # zenoh's default: events as before
+    assert transport.priority_for(RgbdFrame) == zenoh.Priority.DATA_LOW
+    with pytest.raises(TypeError, match=r"Urgent.TRAFFIC: expected one of \('control', 'normal', 'bulk'\)"):
+        @register
+        class Urgent(Message):
+            SCHEMA = "UrgentForTest"
+            TRAFFIC = "urgent"
+
+
+def test_samples_and_replies_carry_their_class_priority(pair) -> None:
+    a, b, ks = pair
+    got: dict[str, zenoh.Priority] = {}
+    sub_hb = b.declare_subscriber(ks.arm_heartbeat, lambda s: got.setdefault("hb", s.priority))
+    sub_state = b.declare_subscriber(ks.orchestrator_state, lambda s: got.setdefault("state", s.priority))
+    hb = TypedPublisher(a, ks.arm_heartbeat, Heartbeat)
+    state = TypedPublisher(a, ks.orchestrator_state, FsmState)
+    stop = serve(a, ks.arm_stop, StopRequest, lambda r: StopReply(True))
+    try:
+        wait_until(lambda: hb.matched() and state.matched())
+        hb.put(Heartbeat("test", 1))
+        state.put(FsmState(stamp_ns=1, state="HOME"))
+        wait_until(lambda: len(got) == 2)
+        assert got == {"hb": zenoh.Priority.INTERACTIVE_HIGH, "state": zenoh.Priority.DATA}
+        replies = list(b.get(ks.arm_stop, payload=StopRequest("test").encode(), timeout=5.0,
+                             priority=transport.priority_for(StopRequest)))
+        assert replies[0].ok is not None and replies[0].ok.priority == zenoh.Priority.INTERACTIVE_HIGH
+        assert query(b, ks.arm_stop, StopRequest("test"), StopReply, 5.0).stopped
+    finally:
+        for e in (sub_hb, sub_state, hb, state, stop):
+            e.undeclare()
+
+
+def _heartbeat_during_a_stall(a: zenoh.Session, b: zenoh.Session, ks: KeySpace, n: int = 40) -> tuple[bool, bool]:
+    """n large camera frames fill the link while the subscribing session is stalled (as in
+    :func:`_burst`); then a heartbeat is put from another thread. Returns (whether that put returned
+    while the link was still stalled, whether the heartbeat arrived). The frames are put with BLOCK,
+    not their DROP, so that the link stays full; their priority is their class's."""
+    release, first, received = threading.Event(), threading.Event(), threading.Event()
+
+    def on_frame(_sample: zenoh.Sample) -> None:
+        if not first.is_set():
+            first.set()
+            release.wait(5.0)
+
+    stalled = b.declare_subscriber(ks.camera_frame, zenoh.handlers.Callback(on_frame, indirect=False))
+    sub = subscribe(b, ks.arm_heartbeat, Heartbeat, lambda m: received.set())
+    frames = a.declare_publisher(ks.camera_frame, congestion_control=zenoh.CongestionControl.BLOCK,
+                                 priority=transport.priority_for(RgbdFrame))
+    hb = TypedPublisher(a, ks.arm_heartbeat, Heartbeat)
+    payload = np.random.default_rng(0).integers(0, 255, 1_500_000, np.uint8).tobytes()  # 1.5 MB on the wire
+    putter = threading.Thread(target=lambda: [frames.put(payload) for _ in range(n)])  # blocks once full
+    beat = threading.Thread(target=lambda: hb.put(Heartbeat("test", 1)))
+    try:
+        wait_until(hb.matched)
+        putter.start()
+        wait_until(first.is_set)
+        time.sleep(0.3)  # 40 frames (60 MB) are more than the link's buffers hold: it is full now
+        beat.start()
+        beat.join(1.0)
+        put_returned = not beat.is_alive()
+        release.set()
+        putter.join(10.0)
+        beat.join(10.0)
+        arrived = received.wait(5.0)
+    finally:
+        release.set()
+        for e in (stalled, sub, frames, hb):
+            e.undeclare()
+    return put_returned, arrived
+
+
+def test_a_heartbeat_is_not_held_up_by_queued_frames(pair) -> None:
+    """A heartbeat ("control") put while camera frames ("bulk") fill a congested link goes into a
+    queue of its own: the put returns at once, and the heartbeat arrives."""
+    a, b, ks = pair
+    assert _heartbeat_during_a_stall(a, b, ks) == (True, True)
+
+
+def test_without_priorities_the_heartbeat_waits_for_the_link(pair, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same burst with one priority for all: the heartbeat's put is held until the link drains
+    (seen: the whole stall), so the test above can fail. Every heartbeat of that thread waits too,
+    and the arm's watchdog stops the motion after heartbeat_timeout_s."""
+    a, b, ks = pair
+    monkeypatch.setattr(transport, "priority_for", lambda _t: zenoh.Priority.DATA)
+    put_returned, _ = _heartbeat_during_a_stall(a, b, ks)
+    assert not put_returned
 
 
 def test_typed_publish_subscribe_and_latest(pair) -> None:
