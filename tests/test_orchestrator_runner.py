@@ -142,6 +142,14 @@ def test_heartbeats_are_published_while_a_motion_is_in_flight(sessions):
         runner.close()
 
 
+def test_a_heartbeat_timeout_must_span_several_periods():
+    RunnerConfig(heartbeat_period_s=0.1, heartbeat_timeout_s=0.3)
+    with pytest.raises(ValueError, match=r"at least 3 heartbeat periods \(0.3 s\), got 0.2"):
+        RunnerConfig(heartbeat_period_s=0.1, heartbeat_timeout_s=0.2)
+    with pytest.raises(ValueError, match="heartbeat_period_s: expected > 0 s"):
+        RunnerConfig(heartbeat_period_s=0.0)
+
+
 def test_orchestrator_process_exits_cleanly_on_sigterm_while_waiting(tmp_path):
     rid = f"t{os.getpid()}sig"
     proc = subprocess.Popen([sys.executable, "-m", "pomona.cli", "orchestrator", "--robot-id", rid],

@@ -70,6 +70,7 @@ from .records import AttemptLog, build_attempt, judge
 log = logging.getLogger("pomona.orchestrator")
 
 REQUIRED_SERVICES: tuple[str, ...] = ("camera", "perception", "planner", "arm")
+MIN_HEARTBEATS_PER_TIMEOUT = 3  # the arm's watchdog outlasts this many heartbeat periods
 NO_HELD_APPLE_RADIUS_M = 0.001  # the planner reads a held radius of 0 as "the named apple's radius"
 
 
@@ -107,6 +108,16 @@ class RunnerConfig:
     heartbeat_timeout_s: float = 2.0
     autostart: bool = True
     run_id: str = ""  # names this harvest run on every scene update (the planner's map is per run); "" = new one
+
+    def __post_init__(self) -> None:
+        # heartbeats may be dropped on a congested link (a stream); the arm stops after
+        # heartbeat_timeout_s without one, so that must span several periods
+        if not self.heartbeat_period_s > 0:
+            raise ValueError(f"heartbeat_period_s: expected > 0 s, got {self.heartbeat_period_s!r}")
+        if not self.heartbeat_timeout_s >= MIN_HEARTBEATS_PER_TIMEOUT * self.heartbeat_period_s - 1e-9:
+            raise ValueError(f"heartbeat_timeout_s: expected at least {MIN_HEARTBEATS_PER_TIMEOUT} heartbeat periods "
+                             f"({MIN_HEARTBEATS_PER_TIMEOUT * self.heartbeat_period_s:g} s), got "
+                             f"{self.heartbeat_timeout_s!r}: one dropped heartbeat would stop the arm")
 
 
 @dataclass
