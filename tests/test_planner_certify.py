@@ -16,6 +16,7 @@ from pomona.sim.generate import START_JOINTS_RAD
 
 SEED = 1003
 LO, HI = rd.lower_limits_rad(), rd.upper_limits_rad()
+NO_HOLE = np.array([0.0, 0.0, 0.0, -1.0])
 
 
 @pytest.fixture(scope="module")
@@ -60,24 +61,103 @@ def test_ball_test_matches_the_brute_force_distance_to_voxel_boxes() -> None:
         exact = float(np.min(np.linalg.norm(np.maximum(np.maximum(lo - p, p - hi), 0.0), axis=1)))
         if abs(exact - d) < 1e-9:
             continue
-        clear = certify._ball_clear(p, d, pyr.cells, pyr.offsets, pyr.shapes, pyr.origin, res, stack)
+        clear = certify._ball_clear(p, d, pyr.cells, pyr.offsets, pyr.shapes, pyr.origin, res, NO_HOLE, stack)
         assert clear == (exact > d)
         n_clear += clear
     assert 300 < n_clear < 2700
 
 
-def test_the_pyramid_holds_every_voxel_the_checkers_use(scene) -> None:
-    """Hard voxels at the line re-check's 5 mm and the apples' octree voxels each lie in an occupied 1 cm cell."""
+def test_the_pyramid_holds_every_hard_voxel_the_checkers_use(scene) -> None:
+    """Hard voxels at the line re-check's 5 mm each lie in an occupied 1 cm cell."""
     pyr = certify.OccupancyPyramid.of_scene(scene)
     res = scene.config.resolution_m
     shape0 = pyr.shapes[0]
     occ = pyr.cells[: pyr.offsets[1]].reshape(shape0)
     k_lo = np.round(pyr.origin / res).astype(np.int64)
-    fine = [scene.hard_voxels_at(0.005), *(single_apple_occupancy(scene, aid) for aid in scene.apples)]
-    for centres in fine:
+    for centres in (scene.hard_voxels_base_m, scene.hard_voxels_at(0.005)):
         keys = np.floor(centres / res).astype(np.int64) - k_lo
         assert np.all((keys >= 0) & (keys < shape0))
         assert np.all(occ[keys[:, 0], keys[:, 1], keys[:, 2]] == 1)
+
+
+def test_apple_bounds_hold_every_apple_voxel_box_of_the_kept_apples(scene) -> None:
+    """Every corner of every voxel box of a kept apple's octree voxels lies in its grown sphere or petiole
+    capsule (the box is convex, and so are they... each box lies in one of the two, checked by its corners
+    against the one its centre is nearer); the left-out apples are not in the bounds."""
+    ids = sorted(scene.apples)
+    left_out = (ids[0], ids[1])
+    bounds = certify.AppleBounds(scene, left_out)
+    assert len(bounds.radius) == len(ids) - 2
+    half = scene.config.apple_resolution_m / 2
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * half
+    for k, aid in enumerate(ids[2:]):
+        a = scene.apples[aid]
+        assert np.allclose(bounds.centre[k], a.centre_base_m)
+        boxes = single_apple_occupancy(scene, aid)[:, None, :] + corners[None]  # (n, 8, 3)
+        d_sphere = np.linalg.norm(boxes - a.centre_base_m, axis=2) - bounds.radius[k]
+        v = a.petiole_p1_base_m - a.petiole_p0_base_m
+        t = np.clip((boxes - a.petiole_p0_base_m) @ v / (v @ v), 0.0, 1.0)
+        axis = a.petiole_p0_base_m + t[..., None] * v
+        d_petiole = np.linalg.norm(boxes - axis, axis=2) - bounds.petiole_radius
+        inside = np.all(d_sphere <= 1e-12, axis=1) | np.all(d_petiole <= 1e-12, axis=1)
+        assert np.all(inside), f"apple {aid}: {int(np.sum(~inside))} voxel boxes stick out of the bounds"
+
+
+def test_apples_test_matches_the_brute_force_distances() -> None:
+    rng = np.random.default_rng(2)
+    n = 12
+    c = rng.uniform(-0.2, 0.2, (n, 3))
+    r = rng.uniform(0.03, 0.05, n)
+    p0 = c + np.array([0.0, 0.0, 0.04])
+    p1 = p0 + rng.normal(0, 0.01, (n, 3)) + np.array([0.0, 0.0, 0.03])
+    pr = 0.006
+    n_clear = 0
+    for _ in range(3000):
+        p = rng.uniform(-0.3, 0.3, 3)
+        d = rng.uniform(0.001, 0.08)
+        v = p1 - p0
+        t = np.clip(np.sum((p - p0) * v, axis=1) / np.sum(v * v, axis=1), 0.0, 1.0)
+        gap = min(float(np.min(np.linalg.norm(p - c, axis=1) - r)),
+                  float(np.min(np.linalg.norm(p - (p0 + t[:, None] * v), axis=1) - pr)))
+        if abs(gap - d) < 1e-9:
+            continue
+        clear = certify._apples_clear(p, d, c, r, p0, p1, pr)
+        assert clear == (gap > d)
+        n_clear += clear
+    assert 300 < n_clear < 2700
+
+
+def test_a_gripper_at_its_target_apple_can_be_certified(scene) -> None:
+    """The target apple and the hard voxels its checker drops around it are not obstacles of the
+    certificate either: along planned approach lines (the fingers closing in on the apple), it certifies
+    configurations, and none that coal finds colliding."""
+    from pomona.common.messages import PlanRequest
+    from pomona.services.planner.core import PlanFailure, Planner, build_problem
+
+    planner = Planner(scene)
+    cfg = CheckerConfig()
+    n_planned = n_configs = n_certified = n_hit = 0
+    for aid in sorted(scene.apples):
+        try:
+            res = planner.solve(build_problem(PlanRequest(f"c-{aid}", np.array(START_JOINTS_RAD), "apple",
+                                                          apple_id=aid, timeout_s=5.0), scene, planner.config))
+        except PlanFailure:
+            continue
+        qs = next(seg.positions_rad for seg in res.segments if seg.label == "approach")
+        soft = planner.cluster_mates(aid)  # the planner's approach may brush the apples touching the target
+        chk = CollisionChecker(scene, aid, dataclasses.replace(cfg, certify=False), soft)
+        cert = CollisionChecker(scene, aid, cfg, soft).certifier
+        assert cert is not None
+        hit = np.asarray(pin.computeCollisionsInParallel(1, chk.pool, np.asfortranarray(qs.T), True, False), bool)
+        ok = cert.free(qs, cfg.pad_m, cfg.self_pad_m)
+        assert not np.any(ok & hit)
+        n_planned, n_configs, n_certified = n_planned + 1, n_configs + len(qs), n_certified + int(ok.sum())
+        n_hit += int(hit.sum())
+        if n_planned == 4:
+            break
+    assert n_planned == 4
+    # seen: 386 of the 618 (564 free for coal); 0 before the target and its cleared voxels were left out
+    assert n_certified > 0.4 * (n_configs - n_hit), (n_certified, n_configs, n_hit)
 
 
 @pytest.mark.parametrize("case", ["no_target", "target_cluster_soft", "held_apple", "fine_voxels"])

@@ -6,10 +6,15 @@ a grid of sub-boxes; both covers contain the shape), posed by the IK's compiled 
 (``ik_kernel.joint_frames``). A configuration is certified free when every sphere keeps more than the
 pair's margin (``security_margin``) from a lower bound on the distance to:
 
-* the scene's hard voxel boxes and, on the same lattice, the voxels meeting every apple and petiole (not
-  only those the checker keeps) grown by a diagonal of the apple voxels that the checker's apple octree
-  is made of (``checker.single_apple_occupancy``): an exact sphere-to-box distance, found by a descent
-  through coarser levels of the occupancy (:class:`OccupancyPyramid`), so free space costs a few tests;
+* the scene's hard voxel boxes: an exact sphere-to-box distance, found by a descent through coarser
+  levels of the occupancy (:class:`OccupancyPyramid`), so free space costs a few tests. The checker of a
+  target apple drops the hard voxels whose centre lies within its clearing margin of the apple; the
+  certificate skips the 1 cm boxes that lie wholly inside that ball (so every voxel of the checker, at any
+  ``voxel_m``, that such a box holds was dropped too);
+* the apples the checker keeps (not its target, nor its soft apples) and their petioles, each grown by a
+  diagonal of the apple voxels that the checker's apple octree is made of
+  (``checker.single_apple_occupancy``): exact sphere-to-sphere and sphere-to-segment distances
+  (:class:`AppleBounds`). So a gripper at its target apple can be certified;
 * the cell's boxes, as solid boxes (the checker has their surface);
 * the robot's own shapes of each self-collision pair, and the held apple's sphere.
 
@@ -28,7 +33,7 @@ import pinocchio as pin
 from pomona.common.ik_kernel import joint_frames, joint_placements, pose_point
 from pomona.services.planner.scene import PlanningScene
 
-__all__ = ["Certifier", "OccupancyPyramid", "robot_spheres"]
+__all__ = ["AppleBounds", "Certifier", "OccupancyPyramid", "robot_spheres"]
 
 SQRT3 = math.sqrt(3.0)
 
@@ -65,27 +70,25 @@ class OccupancyPyramid:
 
     @classmethod
     def of_scene(cls, scene: PlanningScene) -> OccupancyPyramid:
-        """The scene's hard voxels and every apple and petiole, rasterised on the same lattice (each apple
-        voxel of the checker's octree lies within ``apple_resolution_m * sqrt(3)`` of the apple or petiole
-        surface, so those are grown by that much, then every voxel box meeting them is marked)."""
+        """The scene's hard voxels (every target's checker keeps a subset of them, at any ``voxel_m``)."""
         res = scene.config.resolution_m
-        keys = [np.floor(scene.hard_voxels_base_m / res).astype(np.int64).reshape(-1, 3)]
+        return cls(np.floor(scene.hard_voxels_base_m / res).astype(np.int64).reshape(-1, 3), res)
+
+
+class AppleBounds:
+    """Spheres and capsules that contain the apple voxels of the checker's octree, for the apples a checker
+    keeps: each voxel of ``checker.single_apple_occupancy`` meets the apple sphere, or has its centre within
+    the petiole radius plus half a voxel diagonal of the petiole's axis, so it lies within a voxel diagonal
+    (``apple_resolution_m * sqrt(3)``) of the sphere or the petiole capsule; both are grown by that much."""
+
+    def __init__(self, scene: PlanningScene, left_out: tuple[int | None, ...]) -> None:
         grow = scene.config.apple_resolution_m * SQRT3
-        for a in scene.apples.values():
-            for p0, p1, r in ((a.centre_base_m, a.centre_base_m, a.radius_m + grow),
-                              (a.petiole_p0_base_m, a.petiole_p1_base_m, scene.config.petiole_radius_m + grow)):
-                lo = np.floor((np.minimum(p0, p1) - r) / res).astype(np.int64)
-                hi = np.floor((np.maximum(p0, p1) + r) / res).astype(np.int64)
-                g = np.stack(np.meshgrid(*[np.arange(lo[k], hi[k] + 1) for k in range(3)], indexing="ij"),
-                             -1).reshape(-1, 3)
-                # the voxel box's distance to the segment p0-p1 is at most its centre's minus half a diagonal
-                c = (g + 0.5) * res
-                v = p1 - p0
-                vv = float(v @ v)
-                t = np.clip((c - p0) @ v / vv, 0.0, 1.0) if vv > 0 else np.zeros(len(c))
-                d = np.linalg.norm(c - (p0 + t[:, None] * v), axis=1)
-                keys.append(g[d <= r + res * SQRT3 / 2])
-        return cls(np.concatenate(keys), res)  # repeated keys are harmless
+        kept = [a for aid, a in sorted(scene.apples.items()) if aid not in left_out]
+        self.centre = np.array([a.centre_base_m for a in kept], dtype=np.float64).reshape(-1, 3)
+        self.radius = np.array([a.radius_m + grow for a in kept], dtype=np.float64)
+        self.petiole_p0 = np.array([a.petiole_p0_base_m for a in kept], dtype=np.float64).reshape(-1, 3)
+        self.petiole_p1 = np.array([a.petiole_p1_base_m for a in kept], dtype=np.float64).reshape(-1, 3)
+        self.petiole_radius = scene.config.petiole_radius_m + grow
 
 
 def _sphere_cover_capsule(radius: float, half_length: float) -> tuple[np.ndarray, np.ndarray]:
@@ -146,16 +149,29 @@ class Certifier:
 
     def __init__(self, scene: PlanningScene, model: pin.Model, geom_model: pin.GeometryModel,
                  env_pairs: list[tuple[int, int]], self_pairs: list[tuple[int, int]],
-                 env_kind: dict[int, int]) -> None:
+                 env_kind: dict[int, int], left_out_apples: tuple[int | None, ...] = (),
+                 cleared: tuple[np.ndarray, float] | None = None) -> None:
         """``env_pairs`` / ``self_pairs``: (geometry id, geometry id) as the checker has them, robot (or
         held apple) first in an env pair; ``env_kind``: env geometry id -> 1 (hard voxels), 2 (apples)
-        or 4 (the cell's boxes)."""
+        or 4 (the cell's boxes); ``left_out_apples``: the apples that the checker's apple octree lacks
+        (its target and soft apples); ``cleared``: (centre, radius) of the ball in which the checker
+        dropped every hard voxel whose centre lies (``PlanningScene.hard_voxels_excluding``), or None."""
         cache = scene.cache.setdefault("certifier", {})
         if "pyramid" not in cache:
             cache["pyramid"] = OccupancyPyramid.of_scene(scene)
             cache["boxes"] = _cell_boxes(scene)
         self.pyramid: OccupancyPyramid = cache["pyramid"]
         self.boxes = cache["boxes"]
+        apples_key = ("apples", frozenset(left_out_apples))
+        if apples_key not in cache:
+            cache[apples_key] = AppleBounds(scene, tuple(left_out_apples))
+        self.apples: AppleBounds = cache[apples_key]
+        # a 1 cm box lies wholly in the cleared ball when its centre is within the radius less half a diagonal
+        self.hole = np.array([0.0, 0.0, 0.0, -1.0])
+        if cleared is not None:
+            inner = cleared[1] - self.pyramid.resolution_m * SQRT3 / 2
+            if inner > 0:
+                self.hole = np.array([*np.asarray(cleared[0], dtype=np.float64), inner])
         robot_ids = sorted({a for a, _ in env_pairs} | {x for p in self_pairs for x in p})
         joint, self.centre, self.radius, owner = robot_spheres(geom_model, robot_ids)
         # per shape: its spheres' index range, a sphere around them (centred on their mean), its joint, and
@@ -182,10 +198,11 @@ class Certifier:
     def free(self, qs: np.ndarray, env_margin_m: float, self_margin_m: float) -> np.ndarray:
         """(n,) bool: True where configuration ``qs[i]`` is certainly free at these margins."""
         qs = np.ascontiguousarray(np.atleast_2d(qs), dtype=np.float64)
-        p = self.pyramid
+        p, a = self.pyramid, self.apples
         return _certify(qs, self.M_joint, self.centre, self.radius, self.shape_range, self.shape_joint,
                         self.shape_centre, self.shape_radius, self.shape_kinds, self.shape_pairs, p.cells, p.offsets,
-                        p.shapes, p.origin, p.resolution_m, self.boxes, env_margin_m, self_margin_m)
+                        p.shapes, p.origin, p.resolution_m, self.hole, self.boxes, a.centre, a.radius, a.petiole_p0,
+                        a.petiole_p1, a.petiole_radius, env_margin_m, self_margin_m)
 
 
 def _cell_boxes(scene: PlanningScene) -> np.ndarray:
@@ -200,9 +217,10 @@ def _cell_boxes(scene: PlanningScene) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _ball_clear(p, d, cells, offsets, shapes, origin, res, stack):
+def _ball_clear(p, d, cells, offsets, shapes, origin, res, hole, stack):
     """True when no occupied voxel box lies within distance ``d`` of point ``p``: a descent from the top
-    level, into the occupied cells whose box is within ``d`` (``stack``: scratch, (>= 8 * levels + 8, 4))."""
+    level, into the occupied cells whose box is within ``d`` (``stack``: scratch, (>= 8 * levels + 8, 4)).
+    A level-0 box whose centre lies within ``hole[3]`` of ``hole[:3]`` counts as free (none: -1)."""
     top = shapes.shape[0] - 1
     n = 0
     for i in range(shapes[top, 0]):
@@ -230,6 +248,12 @@ def _ball_clear(p, d, cells, offsets, shapes, origin, res, stack):
         if d2 > d * d:
             continue
         if lv == 0:
+            if hole[3] > 0.0:
+                hx = origin[0] + (i + 0.5) * res - hole[0]
+                hy = origin[1] + (j + 0.5) * res - hole[1]
+                hz = origin[2] + (k + 0.5) * res - hole[2]
+                if hx * hx + hy * hy + hz * hz <= hole[3] * hole[3]:
+                    continue
             return False
         for di in range(2):
             for dj in range(2):
@@ -240,10 +264,33 @@ def _ball_clear(p, d, cells, offsets, shapes, origin, res, stack):
 
 
 @numba.njit(cache=True)
-def _env_clear(p, need, kinds, cells, offsets, shapes, origin, res, boxes, stack):
+def _apples_clear(p, d, apple_c, apple_r, pet_p0, pet_p1, pet_r):
+    """True when the ball of radius ``d`` at ``p`` is clear of every (grown) apple sphere and petiole."""
+    for i in range(apple_r.shape[0]):
+        dx, dy, dz = p[0] - apple_c[i, 0], p[1] - apple_c[i, 1], p[2] - apple_c[i, 2]
+        reach = apple_r[i] + d
+        if dx * dx + dy * dy + dz * dz <= reach * reach:
+            return False
+        vx, vy, vz = pet_p1[i, 0] - pet_p0[i, 0], pet_p1[i, 1] - pet_p0[i, 1], pet_p1[i, 2] - pet_p0[i, 2]
+        wx, wy, wz = p[0] - pet_p0[i, 0], p[1] - pet_p0[i, 1], p[2] - pet_p0[i, 2]
+        vv = vx * vx + vy * vy + vz * vz
+        t = 0.0
+        if vv > 0.0:
+            t = min(1.0, max(0.0, (wx * vx + wy * vy + wz * vz) / vv))
+        ex, ey, ez = wx - t * vx, wy - t * vy, wz - t * vz
+        reach = pet_r + d
+        if ex * ex + ey * ey + ez * ez <= reach * reach:
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _env_clear(p, need, kinds, cells, offsets, shapes, origin, res, hole, boxes, apple_c, apple_r, pet_p0, pet_p1,
+               pet_r, stack):
     """Is the ball of radius ``need`` at ``p`` clear of the obstacle sets in ``kinds``?"""
-    # hard voxels and apples: one pyramid holds both
-    if kinds & 3 and not _ball_clear(p, need, cells, offsets, shapes, origin, res, stack):
+    if kinds & 1 and not _ball_clear(p, need, cells, offsets, shapes, origin, res, hole, stack):
+        return False
+    if kinds & 2 and not _apples_clear(p, need, apple_c, apple_r, pet_p0, pet_p1, pet_r):
         return False
     if kinds & 4:
         for b in range(boxes.shape[0]):
@@ -262,7 +309,8 @@ def _env_clear(p, need, kinds, cells, offsets, shapes, origin, res, boxes, stack
 
 @numba.njit(cache=True)
 def _certify(qs, M_joint, centre, radius, shape_range, shape_joint, shape_centre, shape_radius, shape_kinds,
-             shape_pairs, cells, offsets, shapes, origin, res, boxes, env_margin, self_margin):
+             shape_pairs, cells, offsets, shapes, origin, res, hole, boxes, apple_c, apple_r, pet_p0, pet_p1, pet_r,
+             env_margin, self_margin):
     n, nq = qs.shape
     ns, nshape = radius.shape[0], shape_radius.shape[0]
     out = np.zeros(n, dtype=np.bool_)
@@ -278,13 +326,13 @@ def _certify(qs, M_joint, centre, radius, shape_range, shape_joint, shape_centre
         for h in range(nshape):  # each shape against the obstacles: its sphere, else its cover
             pose_point(T_joint, shape_joint[h], shape_centre[h], shape_world[h])
             if _env_clear(shape_world[h], shape_radius[h] + env_margin, shape_kinds[h], cells, offsets, shapes,
-                          origin, res, boxes, stack):
+                          origin, res, hole, boxes, apple_c, apple_r, pet_p0, pet_p1, pet_r, stack):
                 continue
             for k in range(shape_range[h, 0], shape_range[h, 1]):
                 pose_point(T_joint, shape_joint[h], centre[k], world[k])
                 posed[k] = True
                 if not _env_clear(world[k], radius[k] + env_margin, shape_kinds[h], cells, offsets, shapes, origin,
-                                  res, boxes, stack):
+                                  res, hole, boxes, apple_c, apple_r, pet_p0, pet_p1, pet_r, stack):
                     ok = False
                     break
             if not ok:
