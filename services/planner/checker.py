@@ -242,7 +242,8 @@ class CollisionChecker:
 
         Two levels: sparse samples at the coarse margin (each free one certifies the path within half a
         coarse step of it), then dense samples at the fine margin only where the coarse level did not
-        certify (within half a fine step of an uncertified point).
+        certify (within half a fine step of an uncertified point). With a certifier, the sparse level is
+        the certificate alone; without one, coal at the coarse margin.
 
         The verdicts of the last ``MEMO_SIZE`` paths are remembered (keyed by the exact path): path
         shortening asks about the same edges again and again.
@@ -267,7 +268,13 @@ class CollisionChecker:
         t0 = time.perf_counter()
         hit_c = np.zeros(len(qc), dtype=bool)
         rest = self._uncertified(qc, cfg.coarse_pad_m)
-        if len(rest):
+        if len(rest) and self.certifier is not None:
+            # a sparse sample the certificate cannot prove free is left to the dense level, not asked of coal:
+            # where coal finds it free at the coarse margin, the certificate passes the dense samples it
+            # would have spared nearly always (same verdicts; on 9 harvest queries the dense level asked
+            # coal about no more configurations, and coal at the coarse margin had cost 0.11 s of 0.16)
+            hit_c[rest] = True
+        elif len(rest):
             hit_c[rest] = np.asarray(pin.computeCollisionsInParallel(1, self.coarse_pool, np.asfortranarray(qc[rest].T),
                                                                      True, False), dtype=bool)
         self.check_time_s += time.perf_counter() - t0
