@@ -172,7 +172,10 @@ class Certifier:
             inner = cleared[1] - self.pyramid.resolution_m * SQRT3 / 2
             if inner > 0:
                 self.hole = np.array([*np.asarray(cleared[0], dtype=np.float64), inner])
-        robot_ids = sorted({a for a, _ in env_pairs} | {x for p in self_pairs for x in p})
+        # the shapes nearest the gripper first: near obstacles they fail first, which ends a configuration
+        # that cannot be certified sooner (the verdicts do not depend on the order)
+        robot_ids = sorted({a for a, _ in env_pairs} | {x for p in self_pairs for x in p},
+                           key=lambda g: (-int(geom_model.geometryObjects[g].parentJoint), g))
         joint, self.centre, self.radius, owner = robot_spheres(geom_model, robot_ids)
         # per shape: its spheres' index range, a sphere around them (centred on their mean), its joint, and
         # which obstacle sets it meets
