@@ -130,7 +130,8 @@ def test_apples_test_matches_the_brute_force_distances() -> None:
 def test_a_gripper_at_its_target_apple_can_be_certified(scene) -> None:
     """The target apple and the hard voxels its checker drops around it are not obstacles of the
     certificate either: along planned approach lines (the fingers closing in on the apple), it certifies
-    configurations, and none that coal finds colliding."""
+    configurations, and none that coal finds colliding (with the 1 cm voxels, the lines' 5 mm ones, and
+    an apple held, whose checker clears another margin)."""
     from pomona.common.messages import PlanRequest
     from pomona.services.planner.core import PlanFailure, Planner, build_problem
 
@@ -145,14 +146,16 @@ def test_a_gripper_at_its_target_apple_can_be_certified(scene) -> None:
             continue
         qs = next(seg.positions_rad for seg in res.segments if seg.label == "approach")
         soft = planner.cluster_mates(aid)  # the planner's approach may brush the apples touching the target
-        chk = CollisionChecker(scene, aid, dataclasses.replace(cfg, certify=False), soft)
-        cert = CollisionChecker(scene, aid, cfg, soft).certifier
-        assert cert is not None
-        hit = np.asarray(pin.computeCollisionsInParallel(1, chk.pool, np.asfortranarray(qs.T), True, False), bool)
-        ok = cert.free(qs, cfg.pad_m, cfg.self_pad_m)
-        assert not np.any(ok & hit)
-        n_planned, n_configs, n_certified = n_planned + 1, n_configs + len(qs), n_certified + int(ok.sum())
-        n_hit += int(hit.sum())
+        for c in (cfg, dataclasses.replace(cfg, voxel_m=0.005), dataclasses.replace(cfg, attached_radius_m=0.04)):
+            chk = CollisionChecker(scene, aid, dataclasses.replace(c, certify=False), soft)
+            cert = CollisionChecker(scene, aid, c, soft).certifier
+            assert cert is not None
+            hit = np.asarray(pin.computeCollisionsInParallel(1, chk.pool, np.asfortranarray(qs.T), True, False), bool)
+            ok = cert.free(qs, c.pad_m, c.self_pad_m)
+            assert not np.any(ok & hit), f"{int(np.sum(ok & hit))} certified configurations collide in coal ({c})"
+            if c is cfg:
+                n_planned, n_configs, n_certified = n_planned + 1, n_configs + len(qs), n_certified + int(ok.sum())
+                n_hit += int(hit.sum())
         if n_planned == 4:
             break
     assert n_planned == 4
