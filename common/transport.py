@@ -268,7 +268,7 @@ def priority_for(msg_type: type[Message]) -> zenoh.Priority:
     empty. So a heartbeat or a stop ("control") overtakes camera frames ("bulk") that are already
     queued on a congested link, where before it waited behind them. Messages of one class keep their
     order; the classes do not keep order with each other. A query travels in its request's class,
-    and so do its replies."""
+    and zenoh sends its replies at the query's priority (it ignores a priority given to a reply)."""
     return _PRIORITY_OF_TRAFFIC[msg_type.TRAFFIC]
 
 
@@ -323,7 +323,7 @@ class LatchedPublisher(TypedPublisher[M]):
             payload = self._last_bytes
         with q:
             if payload is not None:
-                q.reply(self.key, payload, priority=priority_for(self.msg_type))
+                q.reply(self.key, payload)
 
     @property
     def last(self) -> M | None:
@@ -475,12 +475,10 @@ def query(session: zenoh.Session, key: str, request: Message, reply_type: type[R
 
 
 def _answer(q: zenoh.Query, key: str, request_type: type[M], handler: Callable[[M], Message]) -> None:
-    """Decode, handle and reply to one query (in the request's traffic class, :func:`priority_for`).
-    Does not drop ``q``: the caller does."""
-    priority = priority_for(request_type)
+    """Decode, handle and reply to one query. Does not drop ``q``: the caller does."""
 
     def error(code: str, message: str) -> None:
-        q.reply(key, ErrorReply(code, message, request_type.SCHEMA).encode(), priority=priority)
+        q.reply(key, ErrorReply(code, message, request_type.SCHEMA).encode())
 
     raw = q.payload.to_bytes() if q.payload is not None else b""
     try:
@@ -499,7 +497,7 @@ def _answer(q: zenoh.Query, key: str, request_type: type[M], handler: Callable[[
     if not isinstance(rep, Message):
         error("internal", f"handler returned {type(rep).__name__}, not a Message")
         raise TypeError(f"handler of {key} returned {type(rep).__name__}, not a Message")
-    q.reply(key, rep.encode(), priority=priority)
+    q.reply(key, rep.encode())
 
 
 class WorkerQueryable(Generic[M]):
@@ -540,8 +538,7 @@ class WorkerQueryable(Generic[M]):
             code, why = ("unavailable", "service stopping") if self._closed.is_set() else (
                 "busy", "too many requests in progress")
             with q:
-                q.reply(self.key, ErrorReply(code, why, self.request_type.SCHEMA).encode(),
-                        priority=priority_for(self.request_type))
+                q.reply(self.key, ErrorReply(code, why, self.request_type.SCHEMA).encode())
             return
         self._pending.put(q)
 
@@ -552,8 +549,8 @@ class WorkerQueryable(Generic[M]):
                 return
             try:
                 if self._closed.is_set():
-                    q.reply(self.key, ErrorReply("unavailable", "service stopping", self.request_type.SCHEMA).encode(),
-                            priority=priority_for(self.request_type))
+                    q.reply(self.key, ErrorReply("unavailable", "service stopping",
+                                                 self.request_type.SCHEMA).encode())
                 else:
                     _answer(q, self.key, self.request_type, self._handler)
                 self.handled += 1

@@ -39,7 +39,7 @@ from pomona.common.codec import MessageError, decode
 from pomona.common.keys import KeySpace
 from pomona.common.messages import CaptureRequest, ErrorReply, RgbdFrame
 from pomona.common.service import ServiceContext, run_service, service_parser
-from pomona.common.transport import TypedPublisher, priority_for
+from pomona.common.transport import TypedPublisher
 
 from .captures import CaptureBook, CaptureRequestError, PendingCapture
 from .drivers import DRIVER_NAMES, CameraDriver, CameraError, EndOfStream, FrameTimeout
@@ -93,7 +93,7 @@ class CameraService:
 
     def _reply(self, q: zenoh.Query, payload: bytes) -> None:
         try:
-            q.reply(self.keyspace.camera_capture, payload, priority=priority_for(CaptureRequest))  # the query's class
+            q.reply(self.keyspace.camera_capture, payload)  # at the query's priority (zenoh's rule)
         finally:
             q.drop()
 
