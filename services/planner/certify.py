@@ -154,8 +154,8 @@ class Certifier:
         """``env_pairs`` / ``self_pairs``: (geometry id, geometry id) as the checker has them, robot (or
         held apple) first in an env pair; ``env_kind``: env geometry id -> 1 (hard voxels), 2 (apples)
         or 4 (the cell's boxes); ``left_out_apples``: the apples that the checker's apple octree lacks
-        (its target and soft apples); ``cleared``: (centre, radius) of the ball in which the checker
-        dropped every hard voxel whose centre lies (``PlanningScene.hard_voxels_excluding``), or None."""
+        (its target and soft apples); ``cleared``: the ball in which the checker dropped every hard
+        voxel whose centre lies (``PlanningScene.cleared_ball``), or None."""
         cache = scene.cache.setdefault("certifier", {})
         if "pyramid" not in cache:
             cache["pyramid"] = OccupancyPyramid.of_scene(scene)

@@ -124,13 +124,9 @@ class CollisionChecker:
             gm.addCollisionPair(pin.CollisionPair(a, b))
         self.geom_model = gm
         kind_of = {"hard_voxels": 1, "apples": 2, "static_cell": 4}
-        cleared = None  # the ball in which hard_voxels_excluding dropped the target's voxels
-        if target_apple_id is not None and target_apple_id in scene.apples:
-            a = scene.apples[target_apple_id]
-            cleared = (a.centre_base_m, a.radius_m + (scene.config.target_clear_margin_m if clear is None else clear))
         self.certifier = (Certifier(scene, self.model, gm, env_pairs, self_pairs,
                                     {eid: kind_of[gm.geometryObjects[eid].name] for eid, _ in env_ids},
-                                    (target_apple_id, *soft_apple_ids), cleared)
+                                    (target_apple_id, *soft_apple_ids), scene.cleared_ball(target_apple_id, clear))
                           if self.config.certify else None)
         self.n_env_pairs = len(env_pairs)
         self._set_margins()

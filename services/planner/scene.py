@@ -151,12 +151,20 @@ class PlanningScene:
     def hard_points_excluding(self, apple_id: int | None, margin_m: float | None = None) -> np.ndarray:
         return self._excluding(self.hard_points_base_m, apple_id, margin_m)
 
-    def _excluding(self, pts: np.ndarray, apple_id: int | None, margin_m: float | None) -> np.ndarray:
+    def cleared_ball(self, apple_id: int | None, margin_m: float | None = None) -> tuple[np.ndarray, float] | None:
+        """(centre, radius) of the ball around an apple in which the ``*_excluding`` methods drop every
+        point or voxel centre: the apple's radius plus ``margin_m`` (default ``target_clear_margin_m``);
+        None for no apple or one not in the scene."""
         if apple_id is None or apple_id not in self.apples:
-            return pts
+            return None
         a = self.apples[apple_id]
-        m = self.config.target_clear_margin_m if margin_m is None else margin_m
-        return pts[np.linalg.norm(pts - a.centre_base_m, axis=1) > a.radius_m + m]
+        return a.centre_base_m, a.radius_m + (self.config.target_clear_margin_m if margin_m is None else margin_m)
+
+    def _excluding(self, pts: np.ndarray, apple_id: int | None, margin_m: float | None) -> np.ndarray:
+        ball = self.cleared_ball(apple_id, margin_m)
+        if ball is None:
+            return pts
+        return pts[np.linalg.norm(pts - ball[0], axis=1) > ball[1]]
 
     def soft_occupied(self, points_base_m: np.ndarray) -> np.ndarray:
         """Leaf occupancy (bool) at ``points_base_m`` (..., 3)."""
