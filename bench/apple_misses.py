@@ -18,6 +18,10 @@ It also reports AP50 with the *labelled* instances used as the grouping of the m
 instances by connected components), and the misses by visible area and at the image border. Writes
 ``DIR/apple_misses.json`` with the summary and one row per labelled apple, and ``DIR/apple_misses.png``
 (labelled apples per visible-area bin, split by cause).
+
+Samples with depth have their instances split, merged and grown by depth first (``depth_grouping``, as in the
+scene update and ``pomona evaluate``), unless ``--no-depth-grouping``; ``n_images_depth_grouped`` says how
+many.
 """
 
 from __future__ import annotations
@@ -92,35 +96,43 @@ def oracle_grouping(gt_instances: np.ndarray, pred_apple: np.ndarray, confidence
     return out, scores
 
 
-def analyse(segmenter: Any, dataset: Any) -> dict:
+def analyse(segmenter: Any, dataset: Any, depth_grouping: bool = True) -> dict:
     from pomona.common.messages import PixelClass
+    from pomona.services.perception.depth_grouping import depth_for_grouping, regroup_with_depth
     from pomona.services.perception.metrics import SegmentationEvaluator
     from tqdm import tqdm
 
     apple = int(PixelClass.APPLE)
     ev_model, ev_oracle = SegmentationEvaluator(), SegmentationEvaluator()
     rows: list[dict] = []
+    n_grouped = 0
     for i in tqdm(range(len(dataset)), desc="apple misses"):
         s = dataset[i]
         r = segmenter.infer(s.rgb)
+        cls_map, inst_map, scores = r.class_map, r.instance_map, {x.id: x.score for x in r.instances}
+        if depth_grouping and getattr(s, "depth", None) is not None and s.intrinsics is not None:
+            g = regroup_with_depth(inst_map, scores, depth_for_grouping(s.depth, s.depth_scale_m), s.intrinsics,
+                                   class_map=cls_map)
+            cls_map = cls_map if g.class_map is None else g.class_map
+            inst_map, scores = g.instance_map, g.scores
+            n_grouped += 1
         gt_inst = np.where(s.class_map == apple, s.instance_map, -1)
-        pred_apple = r.class_map == apple
-        ev_model.add(r.class_map, r.confidence, r.instance_map, {x.id: x.score for x in r.instances},
-                     s.class_map, s.instance_map)
+        pred_apple = cls_map == apple
+        ev_model.add(cls_map, r.confidence, inst_map, scores, s.class_map, s.instance_map)
         o_map, o_scores = oracle_grouping(gt_inst, pred_apple, r.confidence)
-        ev_oracle.add(r.class_map, r.confidence, o_map, o_scores, s.class_map, s.instance_map)
+        ev_oracle.add(cls_map, r.confidence, o_map, o_scores, s.class_map, s.instance_map)
         h, w = gt_inst.shape
         for k in np.unique(gt_inst[gt_inst >= 0]).tolist():
             g = gt_inst == k
             ys, xs = np.nonzero(g)
-            iou = best_iou(g, r.instance_map)
+            iou = best_iou(g, inst_map)
             rows.append({
                 "image": s.name, "apple": int(k), "area_px": int(g.sum()),
                 "at_border": bool(ys.min() == 0 or xs.min() == 0 or ys.max() == h - 1 or xs.max() == w - 1),
                 "apple_px_fraction": float(pred_apple[g].mean()), "best_iou": iou,
-                "cause": "matched" if iou >= 0.5 else miss_cause(g, gt_inst, pred_apple, r.instance_map),
+                "cause": "matched" if iou >= 0.5 else miss_cause(g, gt_inst, pred_apple, inst_map),
             })
-    return summarise(rows, ev_model.result(), ev_oracle.result())
+    return {**summarise(rows, ev_model.result(), ev_oracle.result()), "n_images_depth_grouped": n_grouped}
 
 
 def summarise(rows: list[dict], model_metrics: dict, oracle_metrics: dict) -> dict:
@@ -190,8 +202,10 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--title", default="", help="title of the PNG (default: the two AP50 figures)")
+    ap.add_argument("--no-depth-grouping", action="store_true", help="score the model's 2D instances alone")
     a = ap.parse_args(argv)
-    res = analyse(Segmenter(a.weights, num_threads=a.threads), open_dataset(a.data, a.format))
+    res = analyse(Segmenter(a.weights, num_threads=a.threads), open_dataset(a.data, a.format),
+                  depth_grouping=not a.no_depth_grouping)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "apple_misses.json").write_text(json.dumps(res, indent=1))

@@ -59,13 +59,14 @@ from pomona.common.messages import (
 from pomona.common.transport import LivenessWatcher, RemoteError, TransportError, open_session, query
 from pomona.services.perception import apples as ap
 from pomona.services.perception.backends import BACKENDS
+from pomona.services.perception.depth_grouping import DepthGroupingConfig
 from pomona.services.perception.masks import Segmentation, as_segmentation
 from pomona.services.perception.oracle import segmentation_from_render
 from pomona.services.perception.pipeline import PerceptionConfig, SceneUpdate, run_scene_update
 
 THESIS_UPDATE_SCENE_MS = 6840.0
 FALSE_DETECTION_MM = 20.0
-STAGES = ("inference", "masks", "deprojection", "apples", "publish")
+STAGES = ("inference", "depth_grouping", "masks", "deprojection", "apples", "publish")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -178,7 +179,8 @@ def run_frame(seed: int, render: SimRenderReply, truth: SimGroundTruth, segment:
         seg = oracle if segment is None else segment(frame)
         t1 = time.perf_counter()
         result = run_scene_update(frame, seg, cfg)
-        timings = {"inference": 1e3 * (t1 - t0), "masks": result.timings_ms["masks"],
+        timings = {"inference": 1e3 * (t1 - t0), "depth_grouping": result.timings_ms.get("depth_grouping", 0.0),
+                   "masks": result.timings_ms["masks"],
                    "deprojection": result.timings_ms["deprojection"],
                    "apples": result.timings_ms["apples"] + result.timings_ms.get("labels", 0.0)}
         timings["publish"] = publish_cost(session, ks, result)
@@ -187,8 +189,9 @@ def run_frame(seed: int, render: SimRenderReply, truth: SimGroundTruth, segment:
         runs.append(timings)
     assert result is not None
     timings = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+    # the estimates' instance ids are those of the segmentation the scene update used (regrouped by depth)
     mapping = {e.instance_id: e.instance_id for e in result.estimates} if segment is None else \
-        match_instances(seg, oracle.instance_map)
+        match_instances(result.segmentation or seg, oracle.instance_map)
     by_id = {a.apple_id: a for a in truth.apples}
     visible_ids, visible_px = np.unique(oracle.instance_map[oracle.instance_map >= 0], return_counts=True)
     errors = []
@@ -308,6 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot-id", help="use a twin already running under this robot id instead of starting one")
     p.add_argument("--no-plausibility", action="store_true",
                    help="queue every fitted apple (no plausibility check; the behaviour before it existed)")
+    p.add_argument("--no-depth-grouping", action="store_true",
+                   help="keep the model's 2D apple instances (no split and merge by depth; the behaviour before it)")
     return p
 
 
@@ -329,9 +334,8 @@ def _segmenter(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
 
 
 def _config(args: argparse.Namespace) -> PerceptionConfig:
-    if args.no_plausibility:
-        return PerceptionConfig(plausibility=ap.PlausibilityConfig(enabled=False))
-    return PerceptionConfig()
+    return PerceptionConfig(plausibility=ap.PlausibilityConfig(enabled=not args.no_plausibility),
+                            depth_grouping=DepthGroupingConfig(enabled=not args.no_depth_grouping))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -385,7 +389,8 @@ def main(argv: list[str] | None = None) -> int:
         "command": "pomona bench perception " + " ".join(argv if argv is not None else sys.argv[1:]),
         "config": {"apple_erosion_px": PerceptionConfig.apple_erosion_px, "voxel_m": PerceptionConfig.voxel_m,
                    "baseline_shift_m": ap.BaselineConfig.shift_m, "method": _config(args).method,
-                   "plausibility": dataclasses.asdict(_config(args).plausibility)}, **seg_meta,
+                   "plausibility": dataclasses.asdict(_config(args).plausibility),
+                   "depth_grouping": _config(args).depth_grouping.enabled}, **seg_meta,
     }
     report = summarise(results, meta)
     (out_dir / "perception.json").write_text(json.dumps(report, indent=2))

@@ -8,6 +8,8 @@ data rises by more than ``--min-gain``. Two passes. Only the grouping changes, s
 every IoU and the other classes' AP stay as they are. Use a validation set that is neither training
 nor held-out data (the defaults were tuned on twin seeds 10120-10149). Writes ``DIR/grouping.json``:
 the start and best parameters, their AP50 / AP50-95 / touching-apple AP50, and every setting tried.
+It scores the 2D grouping alone: the split and merge by depth that the scene update applies after it
+(``depth_grouping``) is left out, and ``pomona evaluate`` reports this figure as ``apple_2d_grouping``.
 """
 
 from __future__ import annotations

@@ -16,10 +16,13 @@ from pomona.services.perception.datasets import (
     YoloSegDataset,
     import_dataset,
     open_dataset,
+    resize_sample,
     rle_decode,
     rle_decode_string,
     rle_encode,
     rle_encode_string,
+    write_index,
+    write_sample,
 )
 from pomona.services.perception.toy_scenes import toy_source
 from pomona.services.perception.twin_data import generate_dataset, randomise_camera
@@ -161,6 +164,60 @@ def test_generate_with_a_frame_source_writes_the_native_format(tmp_path):
     again = toy_source(3, 1, np.random.default_rng(0))
     got = ds[1]
     assert np.array_equal(got.rgb, again.rgb) and np.array_equal(got.instance_map, again.instance_map)
+
+
+def _with_depth(sample, rng):
+    from pomona.sim.render import intrinsics_for
+
+    h, w = sample.class_map.shape
+    sample.depth = rng.integers(0, 3000, (h, w)).astype(np.uint16)
+    sample.intrinsics = intrinsics_for(w, h, 615.0)
+    sample.depth_scale_m = 0.00025
+    return sample
+
+
+def test_depth_and_intrinsics_round_trip_and_are_checked(tmp_path):
+    rng = np.random.default_rng(4)
+    sample = _with_depth(toy_source(3, 0, rng), rng)
+    write_sample(tmp_path / "d", sample)
+    write_index(tmp_path / "d", "test", [{"name": sample.name, **sample.depth_meta()}])
+    back = NativeDataset(tmp_path / "d")[0]
+    assert back.depth is not None and np.array_equal(back.depth, sample.depth)
+    assert back.depth_scale_m == 0.00025 and back.intrinsics is not None
+    assert (back.intrinsics.fx, back.intrinsics.cx) == (615.0, sample.intrinsics.cx)
+    assert NativeDataset(tmp_path / "d", with_depth=False)[0].depth is None  # training reads colour only
+    # resized: nearest depth, the intrinsics scaled with the image
+    small = resize_sample(back, back.rgb.shape[1] // 2)
+    assert small.depth is not None and small.depth.shape == small.class_map.shape
+    assert small.intrinsics.fx == pytest.approx(615.0 * small.rgb.shape[1] / back.rgb.shape[1])
+    small.validate()
+    # a missing depth file, a depth of the wrong size and intrinsics without their fields are named
+    (tmp_path / "d" / "depth" / f"{sample.name}.png").unlink()
+    with pytest.raises(DatasetError, match=r"depth/.*png is missing"):
+        NativeDataset(tmp_path / "d")[0]
+    bad = _with_depth(toy_source(3, 0, rng), rng)
+    bad.depth = bad.depth[1:]
+    with pytest.raises(DatasetError, match="depth must be uint16"):
+        bad.validate()
+    write_sample(tmp_path / "e", sample)
+    write_index(tmp_path / "e", "test", [{"name": sample.name, "depth_scale_m": 0.001, "intrinsics": {"fx": 1.0}}])
+    with pytest.raises(DatasetError, match="needs 'intrinsics' with"):
+        NativeDataset(tmp_path / "e")[0]
+
+
+def test_twin_samples_carry_the_cameras_depth():
+    from pomona.services.perception.twin_data import twin_source
+
+    src = twin_source()
+    try:
+        s = src(1000, 0, np.random.default_rng([1000, 0, 7]))
+    finally:
+        src.close()
+    s.validate()
+    assert s.depth is not None and s.intrinsics is not None
+    apple = s.class_map == PixelClass.APPLE
+    z = s.depth[apple & (s.depth > 0)] * s.depth_scale_m
+    assert z.size > 1000 and 0.28 <= float(np.median(z)) < 2.0  # apples in front of the camera, in range
 
 
 def test_camera_randomisation_is_seeded_and_keeps_shape():

@@ -175,5 +175,8 @@ def test_tune_grouping_starts_where_evaluate_is_and_never_ends_lower(twin_frames
     assert evaluate_main(["--data", str(data), "--format", "twin", "--out", str(tmp_path / "ev"), "--weights", str(w),
                           "--no-progress"]) == 0
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
-    assert m["apple_instance_ap50"] > 0.2  # not a vacuous comparison
-    assert r["start"]["ap50"] == pytest.approx(m["apple_instance_ap50"], abs=1e-9)
+    # the twin frames carry depth, so evaluate also reports the 2D grouping alone, which is what tune_grouping tunes
+    flat = m["apple_2d_grouping"]
+    assert m["depth_grouping"]["n_images_with_depth"] == 2 and m["depth_grouping"]["enabled"]
+    assert flat["apple_instance_ap50"] > 0.2  # not a vacuous comparison
+    assert r["start"]["ap50"] == pytest.approx(flat["apple_instance_ap50"], abs=1e-9)

@@ -22,7 +22,7 @@ def test_bench_writes_perception_json(tmp_path):
     assert report["segmentation"] == "oracle"
     u = report["update_scene_ms"]
     assert u["median"] > 0 and u["p90"] >= u["median"] and u["capture_excluded"]
-    assert set(u["per_stage"]) == {"inference", "masks", "deprojection", "apples", "publish"}
+    assert set(u["per_stage"]) == {"inference", "depth_grouping", "masks", "deprojection", "apples", "publish"}
     assert "median" in report["inference_ms"]
     for key in ("centre_error_mm", "radius_error_mm"):
         for method in ("robust", "thesis_baseline"):

@@ -1,6 +1,6 @@
 """``pomona dataset generate|import``: build labeled datasets in the pomona-dataset-v1 format.
 
-    pomona dataset generate --seeds 10000-10299 --out data/twin-train [--views 2] [--no-randomise]
+    pomona dataset generate --seeds 10000-10299 --out data/twin-train [--views 2] [--no-randomise] [--no-depth]
     pomona dataset import --src ../shared/data/thesis-samples --format yolo --out data/thesis [--max-width 640]
     pomona dataset import --src annotations.json --format coco --out data/salt
 """
@@ -30,6 +30,9 @@ def main(argv: list[str]) -> int:
     g.add_argument("--out", required=True)
     g.add_argument("--views", type=int, default=1, help="camera views per scene (the first is the start pose)")
     g.add_argument("--no-randomise", action="store_true", help="no domain randomisation")
+    g.add_argument("--no-depth", action="store_true",
+                   help="leave out the depth images (training uses colour only; evaluation uses depth to split and "
+                        "merge apple instances)")
     g.add_argument("--no-progress", action="store_true")
     im = sub.add_parser("import", help="convert a YOLO-seg or COCO dataset")
     im.add_argument("--src", required=True, help="YOLO folder / data.yaml, or COCO .json")
@@ -43,7 +46,7 @@ def main(argv: list[str]) -> int:
             from pomona.services.perception.twin_data import generate_dataset
 
             n = generate_dataset(parse_seeds(a.seeds), a.out, views_per_scene=a.views,
-                                 randomise=not a.no_randomise, progress=not a.no_progress)
+                                 randomise=not a.no_randomise, progress=not a.no_progress, depth=not a.no_depth)
         else:
             n = import_dataset(a.src, a.out, fmt=a.format, max_width=a.max_width, progress=not a.no_progress)
     except DatasetError as e:

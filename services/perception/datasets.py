@@ -7,6 +7,9 @@ On-disk format ("pomona-dataset-v1", what ``pomona dataset generate|import`` wri
     DIR/images/<name>.png            RGB, 8 bit
     DIR/labels/<name>_class.png      uint8 PixelClass per pixel (0 leaves/other .. 4 background)
     DIR/labels/<name>_instance.png   uint16 apple instance per pixel: 0 = none, k = instance k-1
+    DIR/depth/<name>.png             optional: uint16 depth aligned to the image, 0 = invalid; the
+                                     sample's metadata then holds "depth_scale_m" (metres per unit)
+                                     and "intrinsics" {"width", "height", "fx", "fy", "cx", "cy"}
 
 Only apples carry instances; branches, wires and background are "stuff" (see metrics.py for how
 their AP is defined). Imports map the source's class names to :class:`PixelClass` by
@@ -25,7 +28,7 @@ from typing import Any
 import cv2
 import numpy as np
 import yaml
-from pomona.common.messages import PixelClass
+from pomona.common.messages import CameraIntrinsics, PixelClass
 
 DATASET_FORMAT = "pomona-dataset-v1"
 CLASS_NAMES = [c.name.lower() for c in PixelClass]
@@ -57,6 +60,10 @@ class LabeledSample:
     class_map: np.ndarray  # uint8 (H, W)
     instance_map: np.ndarray  # int32 (H, W), apple instance id, -1 none
     meta: dict[str, Any] = field(default_factory=dict)
+    # optional RGB-D: uint16 (H, W) depth aligned to rgb (0 invalid), its scale and the camera's intrinsics
+    depth: np.ndarray | None = None
+    depth_scale_m: float = 0.001
+    intrinsics: CameraIntrinsics | None = None
 
     def validate(self) -> None:
         h, w = self.class_map.shape[:2]
@@ -66,6 +73,36 @@ class LabeledSample:
             raise DatasetError(f"sample {self.name}: instance map shape {self.instance_map.shape} != {(h, w)}")
         if int(self.class_map.max(initial=0)) >= len(PixelClass):
             raise DatasetError(f"sample {self.name}: class ids must be < {len(PixelClass)}")
+        if self.depth is not None:
+            if self.depth.dtype != np.uint16 or self.depth.shape != (h, w):
+                raise DatasetError(f"sample {self.name}: depth must be uint16 ({h}, {w}), got {self.depth.dtype} "
+                                   f"{self.depth.shape}")
+            intr = self.intrinsics
+            if intr is None or (intr.height, intr.width) != (h, w):
+                got = "none" if intr is None else f"{intr.width}x{intr.height}"
+                raise DatasetError(f"sample {self.name}: depth needs intrinsics of {w}x{h}, got {got}")
+            if not self.depth_scale_m > 0:
+                raise DatasetError(f"sample {self.name}: depth_scale_m must be > 0, got {self.depth_scale_m}")
+
+    def depth_meta(self) -> dict[str, Any]:
+        """What the index stores about the sample's depth (empty without depth)."""
+        if self.depth is None or self.intrinsics is None:
+            return {}
+        i = self.intrinsics
+        return {"depth_scale_m": float(self.depth_scale_m),
+                "intrinsics": {"width": i.width, "height": i.height, "fx": i.fx, "fy": i.fy, "cx": i.cx, "cy": i.cy}}
+
+
+def _intrinsics_from_meta(meta: dict[str, Any], where: str) -> CameraIntrinsics:
+    d = meta.get("intrinsics")
+    keys = ("width", "height", "fx", "fy", "cx", "cy")
+    if not isinstance(d, dict) or any(k not in d for k in keys):
+        raise DatasetError(f"{where}: a sample with depth needs 'intrinsics' with {list(keys)}, got {d!r}")
+    try:
+        return CameraIntrinsics(width=int(d["width"]), height=int(d["height"]), fx=float(d["fx"]), fy=float(d["fy"]),
+                                cx=float(d["cx"]), cy=float(d["cy"]), model="none", coeffs=[0.0] * 5)
+    except (TypeError, ValueError) as exc:
+        raise DatasetError(f"{where}: bad intrinsics {d!r}: {exc}") from exc
 
 
 def class_from_name(name: str) -> PixelClass:
@@ -93,6 +130,9 @@ def write_sample(out_dir: Path, sample: LabeledSample) -> None:
     cv2.imwrite(str(out_dir / "labels" / f"{sample.name}_class.png"), sample.class_map.astype(np.uint8))
     inst = (sample.instance_map.astype(np.int64) + 1).clip(0, 65535).astype(np.uint16)
     cv2.imwrite(str(out_dir / "labels" / f"{sample.name}_instance.png"), inst)
+    if sample.depth is not None:
+        (out_dir / "depth").mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(out_dir / "depth" / f"{sample.name}.png"), sample.depth)
 
 
 def write_index(out_dir: Path, source: str, samples_meta: list[dict[str, Any]], extra: dict[str, Any] | None = None) -> None:
@@ -102,10 +142,11 @@ def write_index(out_dir: Path, source: str, samples_meta: list[dict[str, Any]], 
 
 
 class NativeDataset:
-    """A folder in the pomona-dataset-v1 format, read lazily."""
+    """A folder in the pomona-dataset-v1 format, read lazily (depth too, unless ``with_depth`` is False)."""
 
-    def __init__(self, root: str | os.PathLike[str]) -> None:
+    def __init__(self, root: str | os.PathLike[str], with_depth: bool = True) -> None:
         self.root = Path(root)
+        self.with_depth = with_depth
         index_path = self.root / "dataset.json"
         if not index_path.is_file():
             raise DatasetError(f"{self.root}: no dataset.json (expected a {DATASET_FORMAT} folder)")
@@ -126,6 +167,13 @@ class NativeDataset:
         if cls is None or inst is None:
             raise DatasetError(f"{self.root}: labels of sample {name} missing")
         s = LabeledSample(name, rgb, cls.astype(np.uint8), inst.astype(np.int32) - 1, dict(meta))
+        if self.with_depth and "depth_scale_m" in meta:
+            where = f"{self.root}: sample {name}"
+            depth = cv2.imread(str(self.root / "depth" / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+            if depth is None:
+                raise DatasetError(f"{where}: the index says it has depth, but depth/{name}.png is missing")
+            s.depth, s.depth_scale_m = depth, float(meta["depth_scale_m"])
+            s.intrinsics = _intrinsics_from_meta(meta, where)
         s.validate()
         return s
 
@@ -424,12 +472,13 @@ def detect_format(path: str | os.PathLike[str]) -> str:
     raise DatasetError(f"{p}: cannot tell the dataset format; pass --format yolo|coco|twin")
 
 
-def open_dataset(path: str | os.PathLike[str], fmt: str | None = None):
-    """Open a dataset folder/file as a sequence of :class:`LabeledSample` (lazy)."""
+def open_dataset(path: str | os.PathLike[str], fmt: str | None = None, with_depth: bool = True):
+    """Open a dataset folder/file as a sequence of :class:`LabeledSample` (lazy); only the native format
+    carries depth."""
     p = Path(path)
     fmt = fmt or detect_format(p)
     if fmt == "twin":
-        return NativeDataset(p.parent if p.is_file() else p)
+        return NativeDataset(p.parent if p.is_file() else p, with_depth=with_depth)
     if fmt == "yolo":
         return YoloSegDataset(p)
     if fmt == "coco":
@@ -451,7 +500,15 @@ def resize_sample(sample: LabeledSample, max_width: int) -> LabeledSample:
     rgb = cv2.resize(sample.rgb, (nw, nh), interpolation=cv2.INTER_AREA)
     cls = cv2.resize(sample.class_map, (nw, nh), interpolation=cv2.INTER_NEAREST)
     inst = cv2.resize(sample.instance_map, (nw, nh), interpolation=cv2.INTER_NEAREST)
-    return LabeledSample(sample.name, rgb, cls, inst, dict(sample.meta, resized_from=[h, w]))
+    out = LabeledSample(sample.name, rgb, cls, inst, dict(sample.meta, resized_from=[h, w]))
+    if sample.depth is not None and sample.intrinsics is not None:  # nearest depth, intrinsics scaled with it
+        i, sx, sy = sample.intrinsics, nw / w, nh / h
+        out.depth = cv2.resize(sample.depth, (nw, nh), interpolation=cv2.INTER_NEAREST)
+        out.depth_scale_m = sample.depth_scale_m
+        out.intrinsics = CameraIntrinsics(width=nw, height=nh, fx=i.fx * sx, fy=i.fy * sy, cx=(i.cx + 0.5) * sx - 0.5,
+                                          cy=(i.cy + 0.5) * sy - 0.5, model=i.model, coeffs=i.coeffs)
+        out.meta.update(out.depth_meta())
+    return out
 
 
 def import_dataset(src: str | os.PathLike[str], out_dir: str | os.PathLike[str], fmt: str | None = None,

@@ -2,11 +2,17 @@
 
 Writes ``DIR/metrics.json`` (per-class ``iou``, ``mask_ap50``, ``mask_ap50_95``; ``apple_instance_ap50``,
 ``apple_touching_ap50``, ``apple_ap50_by_area``, ``n_images``, the model name, path and sha256), overlay PNGs under
-``DIR/overlays/`` (image | labels | prediction) and prints a table like the thesis's tables 6.2/6.4.
+``DIR/overlays/`` (image | labels | [the model alone, where depth grouping ran |] prediction) and prints a table like the thesis's tables 6.2/6.4.
 Definitions of every figure: :mod:`pomona.services.perception.metrics`.
 
 Images wider than ``--max-width`` (default 640, the D435i stream) are downscaled first, labels
 nearest-neighbour: the model is trained at the 640x480 camera's scale (the thesis samples are 1280x720).
+
+Samples that carry depth (twin datasets made by ``pomona dataset generate``) have their apple instances
+split, merged and grown over leaves pixels by depth (``depth_grouping``), as the scene update does, unless
+``--no-depth-grouping``. The apple figures of the model alone (its 2D grouping, its class map) are then
+kept under ``apple_2d_grouping``, and ``depth_grouping`` says how many images had depth, how many
+instances were split and merged and how many pixels were grown.
 """
 
 from __future__ import annotations
@@ -22,8 +28,15 @@ import cv2
 import numpy as np
 from pomona.common.messages import PixelClass
 from pomona.services.perception.backends import BACKENDS
-from pomona.services.perception.datasets import open_dataset, resize_sample
-from pomona.services.perception.infer import Segmenter
+from pomona.services.perception.datasets import LabeledSample, open_dataset, resize_sample
+from pomona.services.perception.deproject import DepthLimits
+from pomona.services.perception.depth_grouping import (
+    DepthGroupingConfig,
+    DepthGroupingResult,
+    depth_for_grouping,
+    regroup_with_depth,
+)
+from pomona.services.perception.infer import SegmentationResult, Segmenter
 from pomona.services.perception.metrics import AP_CLASSES, SegmentationEvaluator
 
 # RGB colours of the classes in overlays
@@ -55,15 +68,20 @@ def colourise(class_map: np.ndarray, instance_map: np.ndarray | None = None) -> 
 
 
 def overlay_png(rgb: np.ndarray, gt_cls: np.ndarray, gt_inst: np.ndarray, pred_cls: np.ndarray,
-                pred_inst: np.ndarray) -> np.ndarray:
-    """Side by side: image | image+labels | image+prediction (RGB)."""
+                pred_inst: np.ndarray, model_only: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Side by side: image | image+labels | image+prediction (RGB); with ``model_only`` (class map, instance
+    map of the model before the depth grouping) that comes before the prediction."""
     def blend(c: np.ndarray, i: np.ndarray) -> np.ndarray:
         col = colourise(c, i)
         out = (0.45 * rgb + 0.55 * col).astype(np.uint8)
         thin = c == int(PixelClass.METAL_WIRE)
         out[thin] = CLASS_COLOURS[int(PixelClass.METAL_WIRE)]
         return out
-    return np.concatenate([rgb, blend(gt_cls, gt_inst), blend(pred_cls, pred_inst)], axis=1)
+    panels = [rgb, blend(gt_cls, gt_inst)]
+    if model_only is not None:
+        panels.append(blend(*model_only))
+    panels.append(blend(pred_cls, pred_inst))
+    return np.concatenate(panels, axis=1)
 
 
 def format_table(metrics: dict) -> str:
@@ -87,33 +105,77 @@ def format_table(metrics: dict) -> str:
     if by_area:
         lines.append("apple AP50 by visible size (COCO ranges): " + ", ".join(
             f"{k} {f(v).strip()} ({n_area.get(k, 0)})" for k, v in by_area.items()))
+    dg, flat = metrics.get("depth_grouping") or {}, metrics.get("apple_2d_grouping")
+    if flat is not None:
+        lines.append(f"apple instances split / merged by depth in {dg.get('n_images_with_depth')} images: "
+                     f"{dg.get('n_split')} / {dg.get('n_merged')}, {dg.get('n_grown_px')} leaves pixels grown; "
+                     f"the model alone: apple AP50 {f(flat['apple_instance_ap50'])}, touching "
+                     f"{f(flat['apple_touching_ap50'])}, apple IoU {f(flat['iou']['apple'])}")
     for name, row in THESIS_TABLES.items():
         lines.append(f"  {name}: mask mAP50-95 " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in row.items()))
     return "\n".join(lines)
 
 
+def _depth_regrouped(res: SegmentationResult, s: LabeledSample, cfg: DepthGroupingConfig,
+                     limits: DepthLimits) -> tuple[DepthGroupingResult, float] | None:
+    """The sample's apple instances split, merged and grown by its depth, and the ms it took (None without
+    depth)."""
+    if not cfg.enabled or s.depth is None or s.intrinsics is None:
+        return None
+    t0 = time.perf_counter()
+    g = regroup_with_depth(res.instance_map, {k.id: k.score for k in res.instances},
+                           depth_for_grouping(s.depth, s.depth_scale_m, limits), s.intrinsics, cfg,
+                           class_map=res.class_map)
+    return g, 1e3 * (time.perf_counter() - t0)
+
+
 def evaluate_dataset(segmenter: Segmenter, data: str, fmt: str | None, out_dir: str | os.PathLike[str],
                      max_width: int = 640, n_overlays: int = 12, limit: int | None = None,
-                     progress: bool = True) -> dict:
+                     progress: bool = True, depth_grouping: DepthGroupingConfig | None = None,
+                     depth_limits: DepthLimits | None = None) -> dict:
     from tqdm import tqdm
 
+    depth_grouping = depth_grouping or DepthGroupingConfig()
+    depth_limits = depth_limits or DepthLimits()
     ds = open_dataset(data, fmt)
     out = Path(out_dir)
     (out / "overlays").mkdir(parents=True, exist_ok=True)
     ev = SegmentationEvaluator()
+    ev_2d = SegmentationEvaluator()  # the model's own grouping, kept apart where depth changed it
     infer_ms: list[float] = []
+    grouping_ms: list[float] = []
+    n_split = n_merged = n_grown = 0
     n = len(ds) if limit is None else min(limit, len(ds))
     for i in tqdm(range(n), desc="evaluate", disable=not progress, file=sys.stderr):
         s = resize_sample(ds[i], max_width)
         t0 = time.perf_counter()
         res = segmenter.infer(s.rgb)
         infer_ms.append(1e3 * (time.perf_counter() - t0))
-        ev.add(res.class_map, res.confidence, res.instance_map, {k.id: k.score for k in res.instances},
-               s.class_map, s.instance_map)
+        scores_2d = {k.id: k.score for k in res.instances}
+        ev_2d.add(res.class_map, res.confidence, res.instance_map, scores_2d, s.class_map, s.instance_map)
+        regrouped = _depth_regrouped(res, s, depth_grouping, depth_limits)
+        cls_map, inst_map, scores = res.class_map, res.instance_map, scores_2d
+        if regrouped is not None:
+            g, ms = regrouped
+            cls_map = cls_map if g.class_map is None else g.class_map
+            inst_map, scores = g.instance_map, g.scores
+            n_split, n_merged, n_grown = n_split + g.n_split, n_merged + g.n_merged, n_grown + g.n_grown_px
+            grouping_ms.append(ms)
+        ev.add(cls_map, res.confidence, inst_map, scores, s.class_map, s.instance_map)
         if i < n_overlays:
-            png = overlay_png(s.rgb, s.class_map, s.instance_map, res.class_map, res.instance_map)
+            png = overlay_png(s.rgb, s.class_map, s.instance_map, cls_map, inst_map,
+                              None if regrouped is None else (res.class_map, res.instance_map))
             cv2.imwrite(str(out / "overlays" / f"{s.name}.png"), cv2.cvtColor(png, cv2.COLOR_RGB2BGR))
     m = ev.result()
+    m["depth_grouping"] = {"enabled": depth_grouping.enabled, "n_images_with_depth": len(grouping_ms),
+                           "n_split": n_split, "n_merged": n_merged, "n_grown_px": n_grown,
+                           "ms_median": float(np.median(grouping_ms)) if grouping_ms else None}
+    if grouping_ms:
+        flat = ev_2d.result()
+        m["apple_2d_grouping"] = {k: flat[k] for k in ("apple_instance_ap50", "apple_touching_ap50",
+                                                       "apple_ap50_by_area")}
+        m["apple_2d_grouping"]["mask_ap50_95"] = flat["per_class"]["apple"]["mask_ap50_95"]
+        m["apple_2d_grouping"]["iou"] = {c: flat["per_class"][c]["iou"] for c in ("leaves", "apple")}
     m["data"] = str(data)
     m["format"] = fmt or "auto"
     m["max_width"] = max_width
@@ -141,6 +203,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--overlays", type=int, default=12, help="how many overlay PNGs to write")
     p.add_argument("--threshold", action="append", default=[], metavar="CLASS=P",
                    help="per-class threshold override, e.g. metal_wire=0.2 (repeatable)")
+    p.add_argument("--no-depth-grouping", action="store_true",
+                   help="score the model's 2D apple instances even where the data has depth")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     thresholds = {}
@@ -149,7 +213,8 @@ def main(argv: list[str]) -> int:
         thresholds[k] = float(v)
     seg = Segmenter(a.weights, device=a.device, thresholds=thresholds, backend=a.backend, num_threads=a.threads)
     m = evaluate_dataset(seg, a.data, a.format, a.out, max_width=a.max_width, n_overlays=a.overlays,
-                         limit=a.limit, progress=not a.no_progress)
+                         limit=a.limit, progress=not a.no_progress,
+                         depth_grouping=DepthGroupingConfig(enabled=not a.no_depth_grouping))
     print(format_table(m))
     print(f"wrote {Path(a.out) / 'metrics.json'}")
     return 0

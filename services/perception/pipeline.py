@@ -1,13 +1,15 @@
 """The scene update as a pure function: an RGB-D frame and its segmentation in, clouds and apples out.
 
 ``run_scene_update(frame, segmentation, config)`` does the thesis's mask creation, points
-projection and point-cloud segmentation (sections 5.2.4-5.2.6), with per-stage timings. It
+projection and point-cloud segmentation (sections 5.2.4-5.2.6), with per-stage timings. Before the
+masks, the model's apple instances are split and merged by depth (``depth_grouping.py``). It
 never touches zenoh; ``service.py`` is the thin shell around it and ``bench/perception.py``
 calls it in-process.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -21,6 +23,11 @@ from pomona.services.perception.deproject import (
     DepthLimits,
     deproject_depth,
     voxel_downsample,
+)
+from pomona.services.perception.depth_grouping import (
+    DepthGroupingConfig,
+    depth_for_grouping,
+    regroup_with_depth,
 )
 from pomona.services.perception.masks import SceneMasks, Segmentation, build_masks
 
@@ -64,6 +71,8 @@ class PerceptionConfig:
     # thesis (the planner ignores it; the label image still carries it)
     cloud_classes: tuple[PixelClass, ...] = (PixelClass.LEAVES, PixelClass.APPLE, PixelClass.BRANCH,
                                              PixelClass.METAL_WIRE)
+    # the model's apple instances split and merged by depth before the masks are built (not in oracle mode)
+    depth_grouping: DepthGroupingConfig = field(default_factory=DepthGroupingConfig)
 
     def __post_init__(self) -> None:
         if not (self.hard_shadow_m >= 0 and self.hard_shadow_step_m > 0):
@@ -101,6 +110,9 @@ class SceneUpdate:
     tool_pose_world: np.ndarray  # T_world_tool at capture
     timings_ms: dict[str, float] = field(default_factory=dict)
     skipped_apples: dict[int, str] = field(default_factory=dict)  # instance id -> why
+    # the segmentation the masks were built from: the input's, with the apple instances regrouped by depth
+    # when ``depth_grouping`` ran (the estimates' instance ids are its ids)
+    segmentation: Segmentation | None = None
 
     def points_per_class(self) -> dict[str, int]:
         return {c.name.lower(): int(self.clouds_world[c].xyz_m.shape[0]) for c in self.clouds_world}
@@ -226,6 +238,18 @@ def _on_fitted_apples(xyz_cam: np.ndarray, grp: np.ndarray, detections: list[App
     return out
 
 
+def regroup_segmentation(seg: Segmentation, frame: RgbdFrame, cfg: PerceptionConfig) -> Segmentation:
+    """``seg`` with its apple instances split, merged and grown by the frame's depth (``depth_grouping``; the
+    leaves pixels an apple grew over are APPLE in its class map)."""
+    if frame.intrinsics is None:
+        raise BadFrameError("frame has no intrinsics")
+    g = regroup_with_depth(seg.instance_map, seg.instance_scores or {},
+                           depth_for_grouping(frame.depth, frame.depth_scale_m, cfg.depth), frame.intrinsics,
+                           cfg.depth_grouping, seed=cfg.robust.seed + frame.seq, class_map=seg.class_map)
+    class_map = seg.class_map if g.class_map is None else g.class_map
+    return dataclasses.replace(seg, class_map=class_map, instance_map=g.instance_map, instance_scores=g.scores)
+
+
 def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig = PerceptionConfig(),
                      *, detection_method_label: str | None = None) -> SceneUpdate:
     """Masks, clouds and apples of one frame. Raises :class:`BadFrameError` for an unusable frame.
@@ -239,6 +263,11 @@ def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig 
     intr = frame.intrinsics
     if intr is None:  # validate_frame checked it; this narrows the type
         raise BadFrameError("frame has no intrinsics")
+    if cfg.depth_grouping.enabled and seg.source != "oracle":  # the oracle's instances are exact
+        seg = regroup_segmentation(seg, frame, cfg)
+        t_g = time.perf_counter()
+        timings["depth_grouping"] = 1e3 * (t_g - t0)
+        t0 = t_g
     masks = build_masks(seg, apple_erosion_px=cfg.apple_erosion_px, min_apple_pixels=cfg.min_apple_pixels)
     t1 = time.perf_counter()
     timings["masks"] = 1e3 * (t1 - t0)
@@ -344,4 +373,4 @@ def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig 
     labels = label_image(frame, seg, cfg.label_stride)
     timings["labels"] = 1e3 * (time.perf_counter() - t4)
     return SceneUpdate(frame.seq, frame.stamp_ns, clouds_world, clouds_camera, detections, estimates, labels,
-                       masks, t_world_tool, timings, skipped)
+                       masks, t_world_tool, timings, skipped, seg)

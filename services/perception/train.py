@@ -235,7 +235,7 @@ def resolve_device(device: str) -> torch.device:
 
 
 def load_samples(path: str | os.PathLike[str], fmt: str | None = None, limit: int | None = None) -> list[LabeledSample]:
-    ds = open_dataset(path, fmt)
+    ds = open_dataset(path, fmt, with_depth=False)  # the model sees colour only
     n = len(ds) if limit is None else min(limit, len(ds))
     return [ds[i] for i in range(n)]
 

@@ -113,10 +113,13 @@ class TwinFrameSource:
     View 0 of a seed is the thesis's start pose; views >= 1 perturb the arm's joints around it
     (:data:`VIEW_JOINT_SD_RAD`). Scene randomisation is drawn once per seed, camera randomisation
     per frame. The last scene's model and renderer are cached, so several views of one seed are cheap.
+    With ``depth``, each sample also carries the depth the camera would report (the twin's D435i model,
+    ``pomona.sim.noise``, its noise seeded by ``[seed, view, 8]``) and the camera's intrinsics.
     """
 
-    def __init__(self, randomise: bool = True) -> None:
+    def __init__(self, randomise: bool = True, depth: bool = True) -> None:
         self.randomise = randomise
+        self.depth = depth
         self._seed: int | None = None
         self._built: Any = None
         self._renderer: Any = None
@@ -162,21 +165,31 @@ class TwinFrameSource:
         rgb = randomise_camera(out.color, rng) if self.randomise else out.color
         meta = {"seed": seed, "view": view, "joints_rad": joints.tolist(), "randomised": self.randomise,
                 "scene_id": self._scene.scene_id}
-        return LabeledSample(f"s{seed:06d}_v{view:02d}", rgb, out.class_id.astype(np.uint8),
-                             out.instance_id.astype(np.int32), meta)
+        sample = LabeledSample(f"s{seed:06d}_v{view:02d}", rgb, out.class_id.astype(np.uint8),
+                               out.instance_id.astype(np.int32), meta)
+        if self.depth:
+            from pomona.sim.noise import apply_depth_model
+            from pomona.sim.render import intrinsics_for
+
+            sensor = self._scene.sensor
+            sample.depth = apply_depth_model(out.depth_m, sensor, np.random.default_rng([seed, view, 8]), 0.001)
+            sample.depth_scale_m = 0.001
+            sample.intrinsics = intrinsics_for(sensor.width, sensor.height, sensor.fy_px)
+        return sample
 
 
-def twin_source(randomise: bool = True) -> TwinFrameSource:
+def twin_source(randomise: bool = True, depth: bool = True) -> TwinFrameSource:
     """The frame source backed by the twin (``pomona.sim``), rendering in-process."""
-    return TwinFrameSource(randomise)
+    return TwinFrameSource(randomise, depth)
 
 
 def generate_dataset(seeds: Sequence[int], out_dir: str | Path, views_per_scene: int = 1, randomise: bool = True,
-                     progress: bool = True, source: FrameSource | None = None) -> int:
-    """Render ``views_per_scene`` labeled frames of every seed's scene into a dataset folder."""
+                     progress: bool = True, source: FrameSource | None = None, depth: bool = True) -> int:
+    """Render ``views_per_scene`` labeled frames of every seed's scene into a dataset folder (with depth
+    unless ``depth`` is False; ``source`` overrides the twin)."""
     from tqdm import tqdm
 
-    src = source or twin_source(randomise)
+    src = source or twin_source(randomise, depth)
     out = Path(out_dir)
     metas = []
     jobs = [(s, v) for s in seeds for v in range(views_per_scene)]
@@ -184,7 +197,7 @@ def generate_dataset(seeds: Sequence[int], out_dir: str | Path, views_per_scene:
         rng = np.random.default_rng([seed, view, 7])
         sample = src(seed, view, rng)
         write_sample(out, sample)
-        metas.append({"name": sample.name, **{k: _jsonable(v) for k, v in sample.meta.items()}})
+        metas.append({"name": sample.name, **{k: _jsonable(v) for k, v in sample.meta.items()}, **sample.depth_meta()})
     write_index(out, source="twin", samples_meta=metas,
                 extra={"seeds": [int(s) for s in seeds], "views_per_scene": views_per_scene, "randomised": randomise})
     close = getattr(src, "close", None)
