@@ -58,6 +58,7 @@ from pomona.common.messages import (
 )
 from pomona.common.transport import LivenessWatcher, RemoteError, TransportError, open_session, query
 from pomona.services.perception import apples as ap
+from pomona.services.perception import sphere_kernel
 from pomona.services.perception.backends import BACKENDS
 from pomona.services.perception.depth_grouping import DepthGroupingConfig
 from pomona.services.perception.masks import Segmentation, as_segmentation
@@ -353,6 +354,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("--repeats must be >= 1")
     load_start = os.getloadavg()[0]
     segment, seg_meta = _segmenter(args)
+    sphere_kernel.warm_up()  # as the service does at start: no compile inside a timed update
     robot_id = args.robot_id or f"bench{os.getpid()}"
     ks = KeySpace(robot_id)
     session = open_session()

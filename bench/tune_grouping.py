@@ -8,8 +8,10 @@ data rises by more than ``--min-gain``. Two passes. Only the grouping changes, s
 every IoU and the other classes' AP stay as they are. Use a validation set that is neither training
 nor held-out data (the defaults were tuned on twin seeds 10120-10149). Writes ``DIR/grouping.json``:
 the start and best parameters, their AP50 / AP50-95 / touching-apple AP50, and every setting tried.
-It scores the 2D grouping alone: the split and merge by depth that the scene update applies after it
-(``depth_grouping``) is left out, and ``pomona evaluate`` reports this figure as ``apple_2d_grouping``.
+By default it scores the 2D grouping alone: the split, merge and grow by depth that the scene update
+applies after it (``depth_grouping``) is left out, and ``pomona evaluate`` reports this figure as
+``apple_2d_grouping``. ``--with-depth`` scores what the scene update ends with instead: the 2D grouping
+followed by the depth grouping (on data with depth).
 """
 
 from __future__ import annotations
@@ -46,8 +48,11 @@ def network_outputs(weights: str, data: str, fmt: str | None, threads: int) -> l
     return [(seg.forward(pad_to_multiple(s.rgb)), s) for s in (ds[i] for i in tqdm(range(len(ds)), desc="network"))]
 
 
-def score(cache: list[tuple[dict, LabeledSample]], params: GroupingParams) -> dict[str, float]:
-    """Apple instance AP50, AP50-95 and touching-apple AP50 over the cached outputs with ``params``."""
+def score(cache: list[tuple[dict, LabeledSample]], params: GroupingParams, with_depth: bool = False
+          ) -> dict[str, float]:
+    """Apple instance AP50, AP50-95 and touching-apple AP50 over the cached outputs with ``params`` (and the
+    depth grouping after it, with ``with_depth``, on the samples that have depth)."""
+    from pomona.services.perception.depth_grouping import depth_for_grouping, regroup_with_depth
     from pomona.services.perception.infer import postprocess, resolve_thresholds
     from pomona.services.perception.metrics import SegmentationEvaluator
 
@@ -55,8 +60,13 @@ def score(cache: list[tuple[dict, LabeledSample]], params: GroupingParams) -> di
     ev = SegmentationEvaluator()
     for outputs, s in cache:
         res = postprocess(outputs, thr, params, s.rgb.shape[:2])
-        ev.add(res.class_map, res.confidence, res.instance_map, {i.id: i.score for i in res.instances},
-               s.class_map, s.instance_map)
+        cls_map, inst_map, scores = res.class_map, res.instance_map, {i.id: i.score for i in res.instances}
+        if with_depth and s.depth is not None and s.intrinsics is not None:
+            g = regroup_with_depth(inst_map, scores, depth_for_grouping(s.depth, s.depth_scale_m), s.intrinsics,
+                                   class_map=cls_map)
+            cls_map = cls_map if g.class_map is None else g.class_map
+            inst_map, scores = g.instance_map, g.scores
+        ev.add(cls_map, res.confidence, inst_map, scores, s.class_map, s.instance_map)
     r = ev.result()
 
     def num(v: float | None) -> float:
@@ -66,10 +76,10 @@ def score(cache: list[tuple[dict, LabeledSample]], params: GroupingParams) -> di
             "touching_ap50": num(r["apple_touching_ap50"])}
 
 
-def search(cache: list[tuple[dict, LabeledSample]], start: GroupingParams, min_gain: float, passes: int = 2
-           ) -> tuple[GroupingParams, dict, list[dict]]:
+def search(cache: list[tuple[dict, LabeledSample]], start: GroupingParams, min_gain: float, passes: int = 2,
+           with_depth: bool = False) -> tuple[GroupingParams, dict, list[dict]]:
     tried: list[dict] = []
-    best, best_s = start, score(cache, start)
+    best, best_s = start, score(cache, start, with_depth)
     tried.append({"params": dataclasses.asdict(start), **best_s})
     print(f"start: AP50 {best_s['ap50']:.4f}", flush=True)
     for p in range(passes):
@@ -80,7 +90,7 @@ def search(cache: list[tuple[dict, LabeledSample]], start: GroupingParams, min_g
                     continue
                 cand = dataclasses.replace(best, **{name: v})
                 t0 = time.perf_counter()
-                s = score(cache, cand)
+                s = score(cache, cand, with_depth)
                 tried.append({"params": dataclasses.asdict(cand), **s})
                 print(f"pass {p + 1} {name}={v}: AP50 {s['ap50']:.4f} ({time.perf_counter() - t0:.0f} s)", flush=True)
                 if s["ap50"] > best_s["ap50"] + min_gain:
@@ -101,13 +111,15 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--min-gain", type=float, default=0.003, help="smallest AP50 gain that changes a parameter")
     ap.add_argument("--passes", type=int, default=2, help="passes over the parameters (stops early if one changes nothing)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--with-depth", action="store_true",
+                    help="score the 2D grouping followed by the depth grouping (what the scene update ends with)")
     a = ap.parse_args(argv)
     cache = network_outputs(a.weights, a.data, a.format, a.threads)
     start = GroupingParams()
-    best, best_s, tried = search(cache, start, a.min_gain, a.passes)
+    best, best_s, tried = search(cache, start, a.min_gain, a.passes, a.with_depth)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    res = {"weights": a.weights, "data": a.data, "n_images": len(cache),
+    res = {"weights": a.weights, "data": a.data, "n_images": len(cache), "with_depth": a.with_depth,
            "start": tried[0],
            "best": {"params": dataclasses.asdict(best), **best_s},
            "changed": {k: v for k, v in dataclasses.asdict(best).items() if dataclasses.asdict(start)[k] != v},

@@ -180,3 +180,9 @@ def test_tune_grouping_starts_where_evaluate_is_and_never_ends_lower(twin_frames
     assert m["depth_grouping"]["n_images_with_depth"] == 2 and m["depth_grouping"]["enabled"]
     assert flat["apple_instance_ap50"] > 0.2  # not a vacuous comparison
     assert r["start"]["ap50"] == pytest.approx(flat["apple_instance_ap50"], abs=1e-9)
+    # with --with-depth it starts where the scene update ends: evaluate's figure after the depth grouping
+    assert tune_grouping.main(["--weights", str(w), "--data", str(data), "--format", "twin", "--passes", "1",
+                               "--with-depth", "--out", str(tmp_path / "tgd")]) == 0
+    rd = json.loads((tmp_path / "tgd" / "grouping.json").read_text())
+    assert m["apple_instance_ap50"] != pytest.approx(flat["apple_instance_ap50"], abs=1e-6)  # depth changed it here
+    assert rd["with_depth"] and rd["start"]["ap50"] == pytest.approx(m["apple_instance_ap50"], abs=1e-9)

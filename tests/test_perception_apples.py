@@ -193,3 +193,30 @@ def test_plausibility_config_is_validated():
         ap.PlausibilityConfig(min_depth_fraction=-0.1)
     with pytest.raises(ValueError, match="max_rms_m"):
         ap.PlausibilityConfig(max_rms_m=0.0)
+
+
+@pytest.mark.parametrize("fixed", [False, True], ids=["free_radius", "fixed_radius"])
+def test_compiled_gauss_newton_matches_the_numpy_reference(fixed):
+    from perception_synth import d435_rms_m
+    from pomona.services.perception.apples import _gauss_newton, _gauss_newton_reference
+
+    rng = np.random.default_rng(21)
+    for k in range(20):
+        centre = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(0.35, 1.5)])
+        radius = rng.uniform(0.025, 0.06)
+        pts = partial_sphere_cloud(rng, centre, radius, n=int(rng.integers(20, 900)), outlier_fraction=0.1 * (k % 2))
+        start = centre + rng.normal(0, 0.01, 3)
+        r_start = radius * 1.1 if fixed else None
+        for iters in (1, 3, 15):
+            c_ref, r_ref = _gauss_newton_reference(pts, start, r_start, iters)
+            c_fast, r_fast = _gauss_newton(pts, start, r_start, iters)
+            assert np.allclose(c_fast, c_ref, rtol=0, atol=1e-10) and abs(r_fast - r_ref) < 1e-10
+        if not fixed and k % 2 == 0:  # converged near the true sphere on points without outliers
+            c15, r15 = _gauss_newton(pts, start, None, 15)
+            tol = max(2e-3, 2 * float(d435_rms_m(centre[2])))
+            assert np.linalg.norm(c15 - centre) < tol and abs(r15 - radius) < tol
+    # a degenerate cloud (one point repeated): both take the same (tiny) steps, neither raises
+    same = np.repeat(np.array([[0.0, 0.0, 0.5]]), 10, axis=0)
+    start = np.array([0.0, 0.0, 0.55])
+    a, b = _gauss_newton_reference(same, start, None, 5), _gauss_newton(same, start, None, 5)
+    assert np.allclose(a[0], b[0], atol=1e-9) and abs(a[1] - b[1]) < 1e-9

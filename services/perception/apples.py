@@ -117,7 +117,18 @@ def _spheres_from_quads(p: np.ndarray, quads: np.ndarray) -> tuple[np.ndarray, n
 
 
 def _gauss_newton(p: np.ndarray, c: np.ndarray, r: float | None, iters: int) -> tuple[np.ndarray, float]:
-    """Minimise sum (|p - c| - r)^2 over c (and r unless fixed), normal equations (4x4 or 3x3)."""
+    """Minimise sum (|p - c| - r)^2 over c (and r unless fixed): the compiled kernel
+    (``sphere_kernel.gauss_newton_sphere``), the same steps as :func:`_gauss_newton_reference`."""
+    from pomona.services.perception.sphere_kernel import gauss_newton_sphere
+
+    centre, radius = gauss_newton_sphere(np.ascontiguousarray(p, dtype=np.float64), np.asarray(c, np.float64),
+                                         0.0 if r is None else float(r), r is not None, int(iters))
+    return centre, float(radius)
+
+
+def _gauss_newton_reference(p: np.ndarray, c: np.ndarray, r: float | None, iters: int) -> tuple[np.ndarray, float]:
+    """Minimise sum (|p - c| - r)^2 over c (and r unless fixed), normal equations (4x4 or 3x3), in numpy:
+    the reference that the compiled kernel is tested against."""
     c = c.astype(np.float64).copy()
     fixed_r = r is not None
     rr = float(r) if r is not None else float(np.linalg.norm(p - c, axis=1).mean())

@@ -64,6 +64,7 @@ from pomona.common.transport import (
     serve,
 )
 from pomona.services.perception import apples as ap
+from pomona.services.perception import sphere_kernel
 from pomona.services.perception.backends import BACKENDS
 from pomona.services.perception.depth_grouping import DepthGroupingConfig
 from pomona.services.perception.masks import Segmentation, as_segmentation
@@ -134,6 +135,7 @@ class PerceptionService:
     def start(self) -> None:
         s, ks = self.session, self.ks
         camera_to_tool_transform()  # builds the robot model once, before the first update
+        sphere_kernel.warm_up()  # compiles (or loads) the sphere fit's kernel, before the first update
         for cls in PixelClass:  # every class, every update (empty when left out of cloud_classes)
             self._cloud_pubs[cls] = LatchedPublisher(s, ks.perception_cloud(cls), LabeledPointCloud)
         self._apples_pub = LatchedPublisher(s, ks.perception_apples, AppleList)
