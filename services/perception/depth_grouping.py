@@ -1,9 +1,11 @@
-"""Apple instances checked against depth: split a mask that holds two apples, merge the masks of one apple.
+"""Apple instances checked against depth: split a mask that holds two apples, merge the masks of one apple,
+and give an apple back its own pixels that the model labelled leaves.
 
 The model groups apple pixels in the image alone (centre heatmap and offsets, ``infer.group_instances``).
 Where two apples touch, it often gives the smaller one's pixels to its neighbour (the thesis's "merged
-masks"), and a leaf or branch in front of an apple can cut it into two instances. Depth settles both,
-because the visible surface of an apple lies on one sphere:
+masks"), a leaf or branch in front of an apple can cut it into two instances, and parts of green or
+half-hidden apples are labelled leaves. Depth settles all three, because the visible surface of an apple
+lies on one sphere:
 
 * **split**: a sphere is fitted to the instance's points (``apples.fit_sphere_robust``). The points that
   lie off it by more than ``tau`` (``max(off_sphere_min_m, noise_sigmas x`` the D435's depth RMS at the
@@ -26,6 +28,10 @@ because the visible surface of an apple lies on one sphere:
 Split parts other than the first (the one on the instance's own sphere) get the instance's score times
 ``split_score_factor``; a merged instance keeps the higher score. Pure numpy and OpenCV, on the
 instances' bounding boxes; points are in the camera optical frame (``docs/FRAMES.md``).
+
+The thresholds were set against the twin's D435i depth model (``pomona.sim.noise``: independent noise per
+pixel, growing with z^2, and holes at depth edges). A real camera's noise is correlated between
+neighbouring pixels and has more holes on dark or shiny surfaces; that has not been tried here.
 """
 
 from __future__ import annotations
