@@ -203,16 +203,15 @@ class CollisionChecker:
                             self.geom_model.geometryObjects[cp.second].name))
         return out
 
-    def batch_free(self, qs: np.ndarray, coarse: bool = False) -> bool:
-        """True if every configuration in ``qs`` (n, 6) is free and within limits (one call)."""
+    def batch_free(self, qs: np.ndarray) -> bool:
+        """True if every configuration in ``qs`` (n, 6) is free at the fine margin and within limits (one call)."""
         qs = np.asarray(qs, dtype=np.float64)
         self.n_checks += qs.shape[0]
         if not (np.all(qs >= LOWER) and np.all(qs <= UPPER)):
             return False
-        pool = self.coarse_pool if coarse else self.pool
         t0 = time.perf_counter()
-        rest = qs[self._uncertified(qs, self.config.coarse_pad_m if coarse else self.config.pad_m)]
-        res = pin.computeCollisionsInParallel(1, pool, np.asfortranarray(rest.T), True, True) if len(rest) else []
+        rest = qs[self._uncertified(qs, self.config.pad_m)]
+        res = pin.computeCollisionsInParallel(1, self.pool, np.asfortranarray(rest.T), True, True) if len(rest) else []
         self.check_time_s += time.perf_counter() - t0
         # with stop-at-first-in-batch the configurations after a hit are not checked
         self.n_checks += (int(np.argmax(res)) + 1 if np.any(res) else len(rest)) - len(rest)
