@@ -98,7 +98,7 @@ def oracle_grouping(gt_instances: np.ndarray, pred_apple: np.ndarray, confidence
 
 def analyse(segmenter: Any, dataset: Any, depth_grouping: bool = True) -> dict:
     from pomona.common.messages import PixelClass
-    from pomona.services.perception.depth_grouping import depth_for_grouping, regroup_with_depth
+    from pomona.services.perception.depth_grouping import regroup_frame
     from pomona.services.perception.metrics import SegmentationEvaluator
     from tqdm import tqdm
 
@@ -111,10 +111,8 @@ def analyse(segmenter: Any, dataset: Any, depth_grouping: bool = True) -> dict:
         r = segmenter.infer(s.rgb)
         cls_map, inst_map, scores = r.class_map, r.instance_map, {x.id: x.score for x in r.instances}
         if depth_grouping and getattr(s, "depth", None) is not None and s.intrinsics is not None:
-            g = regroup_with_depth(inst_map, scores, depth_for_grouping(s.depth, s.depth_scale_m), s.intrinsics,
-                                   class_map=cls_map)
-            cls_map = cls_map if g.class_map is None else g.class_map
-            inst_map, scores = g.instance_map, g.scores
+            g = regroup_frame(cls_map, inst_map, scores, s.depth, s.depth_scale_m, s.intrinsics)
+            cls_map, inst_map, scores = g.class_map, g.instance_map, g.scores
             n_grouped += 1
         gt_inst = np.where(s.class_map == apple, s.instance_map, -1)
         pred_apple = cls_map == apple

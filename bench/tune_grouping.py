@@ -52,7 +52,7 @@ def score(cache: list[tuple[dict, LabeledSample]], params: GroupingParams, with_
           ) -> dict[str, float]:
     """Apple instance AP50, AP50-95 and touching-apple AP50 over the cached outputs with ``params`` (and the
     depth grouping after it, with ``with_depth``, on the samples that have depth)."""
-    from pomona.services.perception.depth_grouping import depth_for_grouping, regroup_with_depth
+    from pomona.services.perception.depth_grouping import regroup_frame
     from pomona.services.perception.infer import postprocess, resolve_thresholds
     from pomona.services.perception.metrics import SegmentationEvaluator
 
@@ -62,10 +62,8 @@ def score(cache: list[tuple[dict, LabeledSample]], params: GroupingParams, with_
         res = postprocess(outputs, thr, params, s.rgb.shape[:2])
         cls_map, inst_map, scores = res.class_map, res.instance_map, {i.id: i.score for i in res.instances}
         if with_depth and s.depth is not None and s.intrinsics is not None:
-            g = regroup_with_depth(inst_map, scores, depth_for_grouping(s.depth, s.depth_scale_m), s.intrinsics,
-                                   class_map=cls_map)
-            cls_map = cls_map if g.class_map is None else g.class_map
-            inst_map, scores = g.instance_map, g.scores
+            g = regroup_frame(cls_map, inst_map, scores, s.depth, s.depth_scale_m, s.intrinsics)
+            cls_map, inst_map, scores = g.class_map, g.instance_map, g.scores
         ev.add(cls_map, res.confidence, inst_map, scores, s.class_map, s.instance_map)
     r = ev.result()
 

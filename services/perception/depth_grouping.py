@@ -330,5 +330,14 @@ def regroup_with_depth(instance_map: np.ndarray, scores: dict[int, float], depth
     return DepthGroupingResult(out, new_scores, n_split, n_merged, classes, n_grown)
 
 
+def regroup_frame(class_map: np.ndarray, instance_map: np.ndarray, scores: dict[int, float], depth: np.ndarray,
+                  depth_scale_m: float, intr: CameraIntrinsics, cfg: DepthGroupingConfig = DepthGroupingConfig(),
+                  limits: DepthLimits | None = None, seed: int = 0) -> DepthGroupingResult:
+    """:func:`regroup_with_depth` on what a frame or a dataset sample carries: a raw integer depth image (range
+    ``limits`` applied) and the class map, so the result's ``class_map`` is always set."""
+    return regroup_with_depth(instance_map, scores, depth_for_grouping(depth, depth_scale_m, limits), intr, cfg,
+                              seed=seed, class_map=class_map)
+
+
 __all__ = ["DepthGroupingConfig", "DepthGroupingError", "DepthGroupingResult", "check_inputs", "depth_for_grouping",
-           "regroup_with_depth"]
+           "regroup_frame", "regroup_with_depth"]

@@ -2,7 +2,8 @@
 
 Writes ``DIR/metrics.json`` (per-class ``iou``, ``mask_ap50``, ``mask_ap50_95``; ``apple_instance_ap50``,
 ``apple_touching_ap50``, ``apple_ap50_by_area``, ``n_images``, the model name, path and sha256), overlay PNGs under
-``DIR/overlays/`` (image | labels | [the model alone, where depth grouping ran |] prediction) and prints a table like the thesis's tables 6.2/6.4.
+``DIR/overlays/`` (image | labels | [the model alone, where depth grouping ran |] prediction) and prints a
+table like the thesis's tables 6.2/6.4.
 Definitions of every figure: :mod:`pomona.services.perception.metrics`.
 
 Images wider than ``--max-width`` (default 640, the D435i stream) are downscaled first, labels
@@ -30,12 +31,7 @@ from pomona.common.messages import PixelClass
 from pomona.services.perception.backends import BACKENDS
 from pomona.services.perception.datasets import LabeledSample, open_dataset, resize_sample
 from pomona.services.perception.deproject import DepthLimits
-from pomona.services.perception.depth_grouping import (
-    DepthGroupingConfig,
-    DepthGroupingResult,
-    depth_for_grouping,
-    regroup_with_depth,
-)
+from pomona.services.perception.depth_grouping import DepthGroupingConfig, DepthGroupingResult, regroup_frame
 from pomona.services.perception.infer import SegmentationResult, Segmenter
 from pomona.services.perception.metrics import AP_CLASSES, SegmentationEvaluator
 
@@ -123,9 +119,8 @@ def _depth_regrouped(res: SegmentationResult, s: LabeledSample, cfg: DepthGroupi
     if not cfg.enabled or s.depth is None or s.intrinsics is None:
         return None
     t0 = time.perf_counter()
-    g = regroup_with_depth(res.instance_map, {k.id: k.score for k in res.instances},
-                           depth_for_grouping(s.depth, s.depth_scale_m, limits), s.intrinsics, cfg,
-                           class_map=res.class_map)
+    g = regroup_frame(res.class_map, res.instance_map, {k.id: k.score for k in res.instances}, s.depth,
+                      s.depth_scale_m, s.intrinsics, cfg, limits)
     return g, 1e3 * (time.perf_counter() - t0)
 
 
@@ -157,8 +152,7 @@ def evaluate_dataset(segmenter: Segmenter, data: str, fmt: str | None, out_dir: 
         cls_map, inst_map, scores = res.class_map, res.instance_map, scores_2d
         if regrouped is not None:
             g, ms = regrouped
-            cls_map = cls_map if g.class_map is None else g.class_map
-            inst_map, scores = g.instance_map, g.scores
+            cls_map, inst_map, scores = g.class_map, g.instance_map, g.scores
             n_split, n_merged, n_grown = n_split + g.n_split, n_merged + g.n_merged, n_grown + g.n_grown_px
             grouping_ms.append(ms)
         ev.add(cls_map, res.confidence, inst_map, scores, s.class_map, s.instance_map)

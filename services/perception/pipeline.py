@@ -24,11 +24,7 @@ from pomona.services.perception.deproject import (
     deproject_depth,
     voxel_downsample,
 )
-from pomona.services.perception.depth_grouping import (
-    DepthGroupingConfig,
-    depth_for_grouping,
-    regroup_with_depth,
-)
+from pomona.services.perception.depth_grouping import DepthGroupingConfig, regroup_frame
 from pomona.services.perception.masks import SceneMasks, Segmentation, build_masks
 
 CAMERA_FRAME = "camera_color_optical_frame"
@@ -243,11 +239,9 @@ def regroup_segmentation(seg: Segmentation, frame: RgbdFrame, cfg: PerceptionCon
     leaves pixels an apple grew over are APPLE in its class map)."""
     if frame.intrinsics is None:
         raise BadFrameError("frame has no intrinsics")
-    g = regroup_with_depth(seg.instance_map, seg.instance_scores or {},
-                           depth_for_grouping(frame.depth, frame.depth_scale_m, cfg.depth), frame.intrinsics,
-                           cfg.depth_grouping, seed=cfg.robust.seed + frame.seq, class_map=seg.class_map)
-    class_map = seg.class_map if g.class_map is None else g.class_map
-    return dataclasses.replace(seg, class_map=class_map, instance_map=g.instance_map, instance_scores=g.scores)
+    g = regroup_frame(seg.class_map, seg.instance_map, seg.instance_scores or {}, frame.depth, frame.depth_scale_m,
+                      frame.intrinsics, cfg.depth_grouping, cfg.depth, seed=cfg.robust.seed + frame.seq)
+    return dataclasses.replace(seg, class_map=g.class_map, instance_map=g.instance_map, instance_scores=g.scores)
 
 
 def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig = PerceptionConfig(),
