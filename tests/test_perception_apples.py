@@ -220,3 +220,42 @@ def test_compiled_gauss_newton_matches_the_numpy_reference(fixed):
     start = np.array([0.0, 0.0, 0.55])
     a, b = _gauss_newton_reference(same, start, None, 5), _gauss_newton(same, start, None, 5)
     assert np.allclose(a[0], b[0], atol=1e-9) and abs(a[1] - b[1]) < 1e-9
+
+
+def test_compiled_inlier_counts_match_numpy():
+    from pomona.services.perception.apples import _inlier_counts_reference
+    from pomona.services.perception.sphere_kernel import inlier_counts
+
+    rng = np.random.default_rng(5)
+    pts = partial_sphere_cloud(rng, np.array([0.05, -0.02, 0.8]), 0.04, n=700, outlier_fraction=0.2)
+    centres = np.array([0.05, -0.02, 0.8]) + rng.normal(0, 0.01, (64, 3))
+    radii = rng.uniform(0.03, 0.05, 64)
+    for tau in (0.001, 0.003, 0.01):
+        assert np.array_equal(inlier_counts(pts, centres, radii, tau), _inlier_counts_reference(pts, centres, radii, tau))
+    assert inlier_counts(pts, np.zeros((0, 3)), np.zeros(0), 0.01).shape == (0,)
+
+
+def test_the_robust_fit_is_the_same_with_the_compiled_loops_and_with_numpy():
+    import dataclasses
+
+    rng = np.random.default_rng(8)
+    for k in range(30):
+        centre = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), rng.uniform(0.35, 1.4)])
+        pts = partial_sphere_cloud(rng, centre, rng.uniform(0.02, 0.07), n=int(rng.integers(15, 4000)))
+        cfg = ap.RobustFitConfig(seed=k)
+        a = ap.fit_sphere_robust(pts, cfg=cfg)
+        b = ap.fit_sphere_robust(pts, cfg=dataclasses.replace(cfg, compiled=False))
+        assert np.allclose(a.centre_m, b.centre_m, rtol=0, atol=1e-9) and abs(a.radius_m - b.radius_m) < 1e-9
+        assert (a.n_inliers, a.radius_clamped) == (b.n_inliers, b.radius_clamped)
+
+
+def test_sphere_fit_bench_runs_and_checks_the_two_loops_agree(tmp_path):
+    import json
+
+    from pomona.bench import sphere_fit
+
+    assert sphere_fit.main(["--out", str(tmp_path), "--clouds", "1", "--repeats", "1"]) == 0
+    r = json.loads((tmp_path / "sphere_fit.json").read_text())
+    assert r["n_clouds"] == 3 and set(r["settings"]) == {"apple_estimate", "depth_grouping"}
+    for s in r["settings"].values():
+        assert s["max_centre_difference_m"] <= 1e-9 and s["ms_per_fit_median"]["compiled"] > 0

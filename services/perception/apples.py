@@ -69,6 +69,7 @@ class RobustFitConfig:
     d435_subpixel: float = 0.08
     d435_baseline_m: float = 0.050
     seed: int = 0
+    compiled: bool = True  # the numba loops of sphere_kernel; False: their numpy references (the same fits)
 
     def __post_init__(self) -> None:
         lo, hi = self.radius_range_m
@@ -116,10 +117,21 @@ def _spheres_from_quads(p: np.ndarray, quads: np.ndarray) -> tuple[np.ndarray, n
     return c, r, ok
 
 
-def _gauss_newton(p: np.ndarray, c: np.ndarray, r: float | None, iters: int) -> tuple[np.ndarray, float]:
+def _inlier_counts_reference(p: np.ndarray, centres: np.ndarray, radii: np.ndarray, tau: float) -> np.ndarray:
+    """Points of ``p`` within ``tau`` of each sphere's surface, in numpy (``sphere_kernel.inlier_counts``'s reference)."""
+    diff = p[None, :, :] - centres[:, None, :]
+    return (np.abs(np.sqrt(np.einsum("kni,kni->kn", diff, diff)) - radii[:, None]) < tau).sum(axis=1)
+
+
+def _gauss_newton(p: np.ndarray, c: np.ndarray, r: float | None, iters: int, compiled: bool = True
+                  ) -> tuple[np.ndarray, float]:
     """Minimise sum (|p - c| - r)^2 over c (and r unless fixed): the compiled kernel
-    (``sphere_kernel.gauss_newton_sphere``), the same steps as :func:`_gauss_newton_reference`."""
+    (``sphere_kernel.gauss_newton_sphere``), the same steps as :func:`_gauss_newton_reference`, which runs
+    instead when ``compiled`` is False."""
     from pomona.services.perception.sphere_kernel import gauss_newton_sphere
+
+    if not compiled:
+        return _gauss_newton_reference(p, c, r, iters)
 
     centre, radius = gauss_newton_sphere(np.ascontiguousarray(p, dtype=np.float64), np.asarray(c, np.float64),
                                          0.0 if r is None else float(r), r is not None, int(iters))
@@ -185,10 +197,12 @@ def fit_sphere_robust(points_cam: np.ndarray, *, fx: float = 615.0, cfg: RobustF
     best_c: np.ndarray | None = None
     best_r = 0.0
     if ok.any():
+        from pomona.services.perception.sphere_kernel import inlier_counts
+
         cand = np.flatnonzero(ok)
-        diff = sub[None, :, :] - centres[cand, None, :]
-        resid = np.abs(np.sqrt(np.einsum("kni,kni->kn", diff, diff)) - radii[cand, None])
-        scores = (resid < tau).sum(axis=1)
+        count = inlier_counts if cfg.compiled else _inlier_counts_reference
+        scores = count(np.ascontiguousarray(sub), np.ascontiguousarray(centres[cand]),
+                       np.ascontiguousarray(radii[cand]), float(tau))
         k = int(cand[int(np.argmax(scores))])
         best_c, best_r = centres[k], float(radii[k])
     if best_c is None:
@@ -210,11 +224,11 @@ def fit_sphere_robust(points_cam: np.ndarray, *, fx: float = 615.0, cfg: RobustF
         inl = np.abs(np.linalg.norm(pr - c, axis=1) - r) < tau
         if inl.sum() < cfg.min_points:
             inl = np.ones(pr.shape[0], dtype=bool)
-        c, r = _gauss_newton(pr[inl], c, None, cfg.gauss_newton_iterations)
+        c, r = _gauss_newton(pr[inl], c, None, cfg.gauss_newton_iterations, cfg.compiled)
     clamped = False
     if not lo <= r <= hi or not math.isfinite(r):
         r = float(np.clip(r, lo, hi)) if math.isfinite(r) else 0.5 * (lo + hi)
-        c, _ = _gauss_newton(pr[inl], c, r, cfg.gauss_newton_iterations)
+        c, _ = _gauss_newton(pr[inl], c, r, cfg.gauss_newton_iterations, cfg.compiled)
         clamped = True
     if not np.all(np.isfinite(c)):
         raise SphereFitError("robust sphere fit diverged", n)

@@ -1,4 +1,5 @@
-"""The compiled Gauss-Newton step of the robust sphere fit (numba): ``apples._gauss_newton_reference`` step for step.
+"""The compiled inner loops of the robust sphere fit (numba): the Gauss-Newton step
+(``apples._gauss_newton_reference`` step for step) and the count of each RANSAC hypothesis's inliers.
 
 It minimises ``sum (|p - c| - r)^2`` over the centre (and the radius unless it is fixed) with the normal
 equations, 4x4 or 3x3, solved by Gaussian elimination with partial pivoting; it stops when a step's largest
@@ -17,7 +18,24 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["gauss_newton_sphere", "warm_up"]
+__all__ = ["gauss_newton_sphere", "inlier_counts", "warm_up"]
+
+
+@numba.njit(cache=True)
+def inlier_counts(p: np.ndarray, centres: np.ndarray, radii: np.ndarray,
+                  tau: float) -> np.ndarray:  # pragma: no cover - compiled
+    """For each sphere k (``centres`` (K, 3), ``radii`` (K,)): how many points of ``p`` (n, 3) lie within
+    ``tau`` of its surface (strictly), as ``apples`` counted them in numpy."""
+    out = np.zeros(centres.shape[0], np.int64)
+    for k in range(centres.shape[0]):
+        cx, cy, cz, r = centres[k, 0], centres[k, 1], centres[k, 2], radii[k]
+        c = 0
+        for i in range(p.shape[0]):
+            dx, dy, dz = p[i, 0] - cx, p[i, 1] - cy, p[i, 2] - cz
+            if abs(math.sqrt(dx * dx + dy * dy + dz * dz) - r) < tau:
+                c += 1
+        out[k] = c
+    return out
 
 
 @numba.njit(cache=True)
@@ -103,7 +121,8 @@ def gauss_newton_sphere(p: np.ndarray, c0: np.ndarray, r0: float, fixed_r: bool,
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) both variants now, not on the first frame."""
+    """Compile (or load from numba's cache) every kernel now, not on the first frame."""
     p = np.array([[0.0, 0.0, 1.0], [0.01, 0.0, 1.0], [0.0, 0.01, 1.0], [0.0, 0.0, 0.99]])
     gauss_newton_sphere(p, np.zeros(3), 0.05, True, 1)
     gauss_newton_sphere(p, np.zeros(3), 0.0, False, 1)
+    inlier_counts(p, np.zeros((1, 3)), np.ones(1), 0.01)
