@@ -110,7 +110,7 @@ def analyse(segmenter: Any, dataset: Any, depth_grouping: bool = True) -> dict:
         s = dataset[i]
         r = segmenter.infer(s.rgb)
         cls_map, inst_map, scores = r.class_map, r.instance_map, {x.id: x.score for x in r.instances}
-        if depth_grouping and getattr(s, "depth", None) is not None and s.intrinsics is not None:
+        if depth_grouping and s.depth is not None and s.intrinsics is not None:
             g = regroup_frame(cls_map, inst_map, scores, s.depth, s.depth_scale_m, s.intrinsics)
             cls_map, inst_map, scores = g.class_map, g.instance_map, g.scores
             n_grouped += 1

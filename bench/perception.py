@@ -313,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plausibility", action="store_true",
                    help="queue every fitted apple (no plausibility check; the behaviour before it existed)")
     p.add_argument("--no-depth-grouping", action="store_true",
-                   help="keep the model's 2D apple instances (no split and merge by depth; the behaviour before it)")
+                   help="keep the model's 2D apple instances (no split, merge or grow by depth; the behaviour before it)")
     return p
 
 

@@ -69,8 +69,8 @@ class DepthGroupingConfig:
         max_points=400, max_refine_points=500, gauss_newton_iterations=8))
 
     def __post_init__(self) -> None:
-        if self.min_points < ap.RobustFitConfig().min_points:
-            raise ValueError(f"min_points must be >= {ap.RobustFitConfig().min_points} (a sphere fit's minimum), "
+        if self.min_points < self.fit.min_points:
+            raise ValueError(f"min_points must be >= {self.fit.min_points} (the sphere fit's minimum), "
                              f"got {self.min_points}")
         if not (self.off_sphere_min_m > 0 and self.noise_sigmas >= 0):
             raise ValueError("off_sphere_min_m must be > 0 and noise_sigmas >= 0")
@@ -200,7 +200,7 @@ def _merge(parts: list[_Part], fx: float, cfg: DepthGroupingConfig, rng: np.rand
             continue
         for b in order[k + 1:]:
             pb = parts[b].points
-            if not alive[b] or pb.shape[0] < ap.RobustFitConfig().min_points:
+            if not alive[b] or pb.shape[0] < cfg.fit.min_points:
                 continue
             if np.linalg.norm(pb.mean(axis=0) - fa.centre_m) > cfg.merge_max_centre_r * fa.radius_m:
                 continue

@@ -2,7 +2,7 @@
 
 ``run_scene_update(frame, segmentation, config)`` does the thesis's mask creation, points
 projection and point-cloud segmentation (sections 5.2.4-5.2.6), with per-stage timings. Before the
-masks, the model's apple instances are split and merged by depth (``depth_grouping.py``). It
+masks, the model's apple instances are split, merged and grown by depth (``depth_grouping.py``). It
 never touches zenoh; ``service.py`` is the thin shell around it and ``bench/perception.py``
 calls it in-process.
 """
@@ -17,7 +17,14 @@ from functools import lru_cache
 
 import numpy as np
 from pomona.common import frames
-from pomona.common.messages import AppleDetection, LabeledPointCloud, LabelImage, PixelClass, RgbdFrame
+from pomona.common.messages import (
+    AppleDetection,
+    CameraIntrinsics,
+    LabeledPointCloud,
+    LabelImage,
+    PixelClass,
+    RgbdFrame,
+)
 from pomona.services.perception import apples as ap
 from pomona.services.perception.deproject import (
     DepthLimits,
@@ -67,7 +74,7 @@ class PerceptionConfig:
     # thesis (the planner ignores it; the label image still carries it)
     cloud_classes: tuple[PixelClass, ...] = (PixelClass.LEAVES, PixelClass.APPLE, PixelClass.BRANCH,
                                              PixelClass.METAL_WIRE)
-    # the model's apple instances split and merged by depth before the masks are built (not in oracle mode)
+    # the model's apple instances split, merged and grown by depth before the masks are built (not in oracle mode)
     depth_grouping: DepthGroupingConfig = field(default_factory=DepthGroupingConfig)
 
     def __post_init__(self) -> None:
@@ -234,13 +241,12 @@ def _on_fitted_apples(xyz_cam: np.ndarray, grp: np.ndarray, detections: list[App
     return out
 
 
-def regroup_segmentation(seg: Segmentation, frame: RgbdFrame, cfg: PerceptionConfig) -> Segmentation:
+def regroup_segmentation(seg: Segmentation, frame: RgbdFrame, intr: CameraIntrinsics,
+                         cfg: PerceptionConfig) -> Segmentation:
     """``seg`` with its apple instances split, merged and grown by the frame's depth (``depth_grouping``; the
-    leaves pixels an apple grew over are APPLE in its class map)."""
-    if frame.intrinsics is None:
-        raise BadFrameError("frame has no intrinsics")
+    leaves pixels an apple grew over are APPLE in its class map). ``intr``: the frame's intrinsics."""
     g = regroup_frame(seg.class_map, seg.instance_map, seg.instance_scores or {}, frame.depth, frame.depth_scale_m,
-                      frame.intrinsics, cfg.depth_grouping, cfg.depth, seed=cfg.robust.seed + frame.seq)
+                      intr, cfg.depth_grouping, cfg.depth, seed=cfg.robust.seed + frame.seq)
     return dataclasses.replace(seg, class_map=g.class_map, instance_map=g.instance_map, instance_scores=g.scores)
 
 
@@ -258,7 +264,7 @@ def run_scene_update(frame: RgbdFrame, seg: Segmentation, cfg: PerceptionConfig 
     if intr is None:  # validate_frame checked it; this narrows the type
         raise BadFrameError("frame has no intrinsics")
     if cfg.depth_grouping.enabled and seg.source != "oracle":  # the oracle's instances are exact
-        seg = regroup_segmentation(seg, frame, cfg)
+        seg = regroup_segmentation(seg, frame, intr, cfg)
         t_g = time.perf_counter()
         timings["depth_grouping"] = 1e3 * (t_g - t0)
         t0 = t_g

@@ -332,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plausible-max-rms-mm", type=float, default=1e3 * pl.max_rms_m,
                    help="largest sphere-fit RMS residual (mm) of a queued apple")
     p.add_argument("--depth-grouping", action=argparse.BooleanOptionalAction, default=True,
-                   help="split and merge the model's apple instances by depth before the masks (depth_grouping.py; "
+                   help="split, merge and grow the model's apple instances by depth before the masks (depth_grouping.py; "
                    "never in oracle mode, whose instances are exact)")
     p.add_argument("--oracle-frame", choices=FRAME_SOURCES, default="camera",
                    help="oracle mode: take the frame from the camera service (default) or the twin's render")
