@@ -29,6 +29,7 @@ service stops and exits with status 1.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import inspect
 import logging
 import os
@@ -36,7 +37,8 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from types import FrameType
 from typing import Any, Protocol, runtime_checkable
@@ -241,12 +243,9 @@ def run_service(name: str, build: Build, argv: list[str] | None = None, *,
                 log.error("%s: a periodic task failed; stopping", name)
                 break
     finally:
-        watchdog = threading.Timer(exit_timeout_s, _force_exit, args=(name, exit_timeout_s))
-        watchdog.daemon = True
-        watchdog.start()
-        errors = release(list(resources) + ([token] if token is not None else []))  # token goes first
-        session.close()
-        watchdog.cancel()
+        with exit_watchdog(name, exit_timeout_s):
+            errors = release(list(resources) + ([token] if token is not None else []))  # token goes first
+            session.close()
         for signum, handler in previous.items():
             signal.signal(signum, handler)
     for exc in errors:
@@ -254,7 +253,29 @@ def run_service(name: str, build: Build, argv: list[str] | None = None, *,
     return 1 if errors else 0
 
 
+@contextmanager
+def exit_watchdog(name: str, timeout_s: float = 5.0) -> Iterator[None]:
+    """Bound a process's shutdown: wrap the closing of its resources and session in this.
+
+    If the block has not finished after ``timeout_s``, every thread's stack is written to stderr
+    (so a hang can be diagnosed from the log) and the process exits at once with status 70.
+    For the services whose ``main`` does not use :func:`run_service`.
+    """
+    if not timeout_s > 0:
+        raise ValueError(f"exit_watchdog: timeout_s must be > 0 s, got {timeout_s!r}")
+    timer = threading.Timer(timeout_s, _force_exit, args=(name, timeout_s))
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+
+
 def _force_exit(name: str, timeout_s: float) -> None:
-    sys.stderr.write(f"pomona {name}: shutdown took more than {timeout_s:.3g} s, exiting now\n")
+    sys.stderr.write(f"pomona {name}: shutdown took more than {timeout_s:.3g} s, exiting now; "
+                     "the threads' stacks follow\n")
+    sys.stderr.flush()
+    faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
     sys.stderr.flush()
     os._exit(70)

@@ -29,7 +29,13 @@ from pomona.common.messages import (
     StopReply,
     StopRequest,
 )
-from pomona.common.service import Periodic, run_service, service_parser, transport_config_from_args
+from pomona.common.service import (
+    Periodic,
+    exit_watchdog,
+    run_service,
+    service_parser,
+    transport_config_from_args,
+)
 from pomona.common.transport import (
     LatchedPublisher,
     Latest,
@@ -576,11 +582,35 @@ def test_service_exit_watchdog_when_release_hangs() -> None:
         proc.terminate()
         _, err = proc.communicate(timeout=15)
         assert proc.returncode == 70 and "shutdown took more than" in err
+        assert "most recent call first" in err, err[-2000:]  # the threads' stacks, for the log
     finally:
         if proc.poll() is None:
             proc.kill()
         w.undeclare()
         me.close()
+
+
+_HANG_IN_WATCHDOG = """
+import sys, threading
+from pomona.common.service import exit_watchdog
+with exit_watchdog("hangs", float(sys.argv[1])):
+    if sys.argv[2] == "hang":
+        threading.Event().wait()
+print("closed")
+"""
+
+
+def test_exit_watchdog_ends_a_hung_shutdown_with_the_stacks() -> None:
+    hung = subprocess.run([sys.executable, "-c", _HANG_IN_WATCHDOG, "0.5", "hang"], capture_output=True,
+                          text=True, timeout=60)
+    assert hung.returncode == 70, hung.stderr
+    assert "pomona hangs: shutdown took more than 0.5 s" in hung.stderr
+    assert "most recent call first" in hung.stderr and "wait" in hung.stderr  # the hung thread's stack
+    quick = subprocess.run([sys.executable, "-c", _HANG_IN_WATCHDOG, "0.5", "go"], capture_output=True,
+                           text=True, timeout=60)
+    assert quick.returncode == 0 and quick.stdout.strip() == "closed", quick.stderr
+    with pytest.raises(ValueError, match="timeout_s must be > 0"), exit_watchdog("x", 0.0):
+        pass
 
 
 def test_run_service_in_process_and_bad_build(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -38,6 +38,7 @@ from pomona.common.messages import (
     StopReply,
     StopRequest,
 )
+from pomona.common.service import exit_watchdog
 from pomona.common.transport import TypedPublisher, declare_token, open_session, serve, subscribe
 
 from .drivers.base import ArmDriver, DriverError, GripperReading
@@ -242,9 +243,10 @@ def main(argv: list[str] | None = None) -> int:
         log.info("arm (%s driver) serving %s", driver.name, ks.arm_execute)
         done.wait()
     finally:
-        if service is not None:
-            service.close()
-        if driver is not None:
-            driver.close()
-        session.close()
+        with exit_watchdog("arm", 10.0):
+            if service is not None:
+                service.close()
+            if driver is not None:
+                driver.close()
+            session.close()
     return 0

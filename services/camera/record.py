@@ -25,6 +25,7 @@ from pathlib import Path
 from pomona.common.codec import MessageError
 from pomona.common.keys import KeySpace
 from pomona.common.messages import RgbdFrame
+from pomona.common.service import exit_watchdog
 from pomona.common.transport import TransportConfig, open_session, subscribe
 from tqdm import tqdm
 
@@ -114,12 +115,13 @@ def main(argv: list[str] | None = None) -> int:
                 break
             stop.wait(0.05)
     finally:
-        sub.undeclare()
-        if not rec.done.is_set():
-            rec.stop()
-        writer.join(timeout=10)
-        progress.close()
-        session.close()
+        with exit_watchdog("camera record", 20.0):  # the writer gets 10 s to write what it holds
+            sub.undeclare()
+            if not rec.done.is_set():
+                rec.stop()
+            writer.join(timeout=10)
+            progress.close()
+            session.close()
     print(json.dumps({"out": str(out), "written": rec.written, "dropped": rec.dropped,
                       "decode_errors": rec.decode_errors, "seconds": round(time.monotonic() - t0, 3)}))
     return 0 if rec.written > 0 else 1

@@ -19,6 +19,7 @@ import time
 
 from pomona.common.keys import KeySpace
 from pomona.common.messages import FsmState, HarvestAttempt
+from pomona.common.service import exit_watchdog
 from pomona.common.transport import open_session
 
 from . import fsm
@@ -179,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
             with open(args.summary, "w", encoding="utf-8") as fh:
                 json.dump(summary, fh, indent=1)
     finally:
-        runner.close()
-        session.close()
+        with exit_watchdog("orchestrator", 10.0):
+            runner.close()
+            session.close()
     return 0 if m.phase == fsm.Phase.DONE else 1

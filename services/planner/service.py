@@ -41,6 +41,7 @@ from pomona.common.messages import (
     PlanReply,
     PlanRequest,
 )
+from pomona.common.service import exit_watchdog
 from pomona.common.transport import (
     LatchedPublisher,
     TransportConfig,
@@ -305,8 +306,9 @@ def main(argv: list[str] | None = None) -> int:
         while not stop.is_set():
             stop.wait(0.2)
     finally:
-        service.close()
-        session.close()
+        with exit_watchdog("planner", 8.0):  # the worker gets 2 s to finish a plan
+            service.close()
+            session.close()
     return 0
 
 
