@@ -19,9 +19,9 @@ instances by connected components), and the misses by visible area and at the im
 ``DIR/apple_misses.json`` with the summary and one row per labelled apple, and ``DIR/apple_misses.png``
 (labelled apples per visible-area bin, split by cause).
 
-Samples with depth have their instances split, merged and grown by depth first (``depth_grouping``, as in the
-scene update and ``pomona evaluate``), unless ``--no-depth-grouping``; ``n_images_depth_grouped`` says how
-many.
+Samples with depth have their instances regrouped by depth first (``depth_grouping``: split, merge, grow, seed
+and the scores, as in the scene update and ``pomona evaluate``; ``--depth-grouping-steps`` picks the steps),
+unless ``--no-depth-grouping``; ``n_images_depth_grouped`` says how many.
 """
 
 from __future__ import annotations
@@ -96,9 +96,9 @@ def oracle_grouping(gt_instances: np.ndarray, pred_apple: np.ndarray, confidence
     return out, scores
 
 
-def analyse(segmenter: Any, dataset: Any, depth_grouping: bool = True) -> dict:
+def analyse(segmenter: Any, dataset: Any, depth_grouping: bool = True, steps: str = "all") -> dict:
     from pomona.common.messages import PixelClass
-    from pomona.services.perception.depth_grouping import regroup_frame
+    from pomona.services.perception.depth_grouping import regroup_frame, step_set
     from pomona.services.perception.metrics import SegmentationEvaluator
     from tqdm import tqdm
 
@@ -111,7 +111,8 @@ def analyse(segmenter: Any, dataset: Any, depth_grouping: bool = True) -> dict:
         r = segmenter.infer(s.rgb)
         cls_map, inst_map, scores = r.class_map, r.instance_map, {x.id: x.score for x in r.instances}
         if depth_grouping and s.depth is not None and s.intrinsics is not None:
-            g = regroup_frame(cls_map, inst_map, scores, s.depth, s.depth_scale_m, s.intrinsics)
+            g = regroup_frame(cls_map, inst_map, scores, s.depth, s.depth_scale_m, s.intrinsics, step_set(steps),
+                              apple_probability=r.apple_probability)
             cls_map, inst_map, scores = g.class_map, g.instance_map, g.scores
             n_grouped += 1
         gt_inst = np.where(s.class_map == apple, s.instance_map, -1)
@@ -191,6 +192,7 @@ def plot(summary: dict, path: str | Path, title: str = "") -> None:
 
 def main(argv: list[str]) -> int:
     from pomona.services.perception.datasets import open_dataset
+    from pomona.services.perception.depth_grouping import STEP_SETS
     from pomona.services.perception.infer import DEFAULT_WEIGHTS, Segmenter
 
     ap = argparse.ArgumentParser(prog="pomona bench apple_misses", description=__doc__.split("\n\n")[0])
@@ -201,9 +203,11 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--title", default="", help="title of the PNG (default: the two AP50 figures)")
     ap.add_argument("--no-depth-grouping", action="store_true", help="score the model's 2D instances alone")
+    ap.add_argument("--depth-grouping-steps", choices=STEP_SETS, default="all",
+                    help="which steps of the depth grouping run (depth_grouping.STEP_SETS; default all)")
     a = ap.parse_args(argv)
     res = analyse(Segmenter(a.weights, num_threads=a.threads), open_dataset(a.data, a.format),
-                  depth_grouping=not a.no_depth_grouping)
+                  depth_grouping=not a.no_depth_grouping, steps=a.depth_grouping_steps)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "apple_misses.json").write_text(json.dumps(res, indent=1))

@@ -60,7 +60,7 @@ from pomona.common.transport import LivenessWatcher, RemoteError, TransportError
 from pomona.services.perception import apples as ap
 from pomona.services.perception import sphere_kernel
 from pomona.services.perception.backends import BACKENDS
-from pomona.services.perception.depth_grouping import DepthGroupingConfig
+from pomona.services.perception.depth_grouping import STEP_SETS, step_set
 from pomona.services.perception.masks import Segmentation, as_segmentation
 from pomona.services.perception.oracle import segmentation_from_render
 from pomona.services.perception.pipeline import PerceptionConfig, SceneUpdate, run_scene_update
@@ -313,7 +313,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plausibility", action="store_true",
                    help="queue every fitted apple (no plausibility check; the behaviour before it existed)")
     p.add_argument("--no-depth-grouping", action="store_true",
-                   help="keep the model's 2D apple instances (no split, merge or grow by depth; the behaviour before it)")
+                   help="keep the model's 2D apple instances (no depth grouping at all; the behaviour before it)")
+    p.add_argument("--depth-grouping-steps", choices=STEP_SETS, default="all",
+                   help="which steps of the depth grouping run (depth_grouping.STEP_SETS; default all)")
     return p
 
 
@@ -335,8 +337,9 @@ def _segmenter(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
 
 
 def _config(args: argparse.Namespace) -> PerceptionConfig:
+    grouping = dataclasses.replace(step_set(args.depth_grouping_steps), enabled=not args.no_depth_grouping)
     return PerceptionConfig(plausibility=ap.PlausibilityConfig(enabled=not args.no_plausibility),
-                            depth_grouping=DepthGroupingConfig(enabled=not args.no_depth_grouping))
+                            depth_grouping=grouping)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -392,7 +395,8 @@ def main(argv: list[str] | None = None) -> int:
         "config": {"apple_erosion_px": PerceptionConfig.apple_erosion_px, "voxel_m": PerceptionConfig.voxel_m,
                    "baseline_shift_m": ap.BaselineConfig.shift_m, "method": _config(args).method,
                    "plausibility": dataclasses.asdict(_config(args).plausibility),
-                   "depth_grouping": _config(args).depth_grouping.enabled}, **seg_meta,
+                   "depth_grouping": _config(args).depth_grouping.enabled,
+                   "depth_grouping_steps": args.depth_grouping_steps}, **seg_meta,
     }
     report = summarise(results, meta)
     (out_dir / "perception.json").write_text(json.dumps(report, indent=2))

@@ -62,7 +62,8 @@ def score(cache: list[tuple[dict, LabeledSample]], params: GroupingParams, with_
         res = postprocess(outputs, thr, params, s.rgb.shape[:2])
         cls_map, inst_map, scores = res.class_map, res.instance_map, {i.id: i.score for i in res.instances}
         if with_depth and s.depth is not None and s.intrinsics is not None:
-            g = regroup_frame(cls_map, inst_map, scores, s.depth, s.depth_scale_m, s.intrinsics)
+            g = regroup_frame(cls_map, inst_map, scores, s.depth, s.depth_scale_m, s.intrinsics,
+                              apple_probability=res.apple_probability)
             cls_map, inst_map, scores = g.class_map, g.instance_map, g.scores
         ev.add(cls_map, res.confidence, inst_map, scores, s.class_map, s.instance_map)
     r = ev.result()

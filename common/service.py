@@ -270,6 +270,7 @@ def exit_watchdog(name: str, timeout_s: float = 5.0) -> Iterator[None]:
         yield
     finally:
         timer.cancel()
+        timer.join()  # its thread is gone before the interpreter shuts down
 
 
 def _force_exit(name: str, timeout_s: float) -> None:

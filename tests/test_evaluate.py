@@ -186,3 +186,26 @@ def test_tune_grouping_starts_where_evaluate_is_and_never_ends_lower(twin_frames
     rd = json.loads((tmp_path / "tgd" / "grouping.json").read_text())
     assert m["apple_instance_ap50"] != pytest.approx(flat["apple_instance_ap50"], abs=1e-6)  # depth changed it here
     assert rd["with_depth"] and rd["start"]["ap50"] == pytest.approx(m["apple_instance_ap50"], abs=1e-9)
+
+
+def test_depth_grouping_bench_times_every_step_set_and_counts_what_evaluate_counts(twin_frames, tmp_path):
+    """`pomona bench depth_grouping` on twin frames: every named step set, and the default's counts are
+    `pomona evaluate`'s; `--depth-grouping-steps split_merge` grows nothing and seeds nothing."""
+    from pomona.bench import depth_grouping as bench
+    from pomona.services.perception.depth_grouping import STEP_SETS
+
+    assert bench.main(["--data", str(twin_frames), "--out", str(tmp_path / "b"), "--repeats", "1"]) == 0
+    r = json.loads((tmp_path / "b" / "depth_grouping.json").read_text())
+    assert r["n_frames"] == 2 and list(r["variants"]) == list(STEP_SETS)
+    assert r["variants"]["grow_leaves"]["ratio_to_grow_leaves"] == pytest.approx(1.0)
+    assert all(v["ms_median"] > 0 for v in r["variants"].values())
+    assert r["variants"]["split_merge"]["n_grown_px"] == 0 and r["variants"]["split_merge"]["n_seeded"] == 0
+    assert evaluate_main(["--data", str(twin_frames), "--format", "twin", "--out", str(tmp_path / "ev"),
+                          "--no-progress", "--overlays", "0"]) == 0
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())["depth_grouping"]
+    for key in ("n_split", "n_merged", "n_grown_px", "n_seeded"):
+        assert r["variants"]["all"][key] == m[key], key
+    assert evaluate_main(["--data", str(twin_frames), "--format", "twin", "--out", str(tmp_path / "ev2"),
+                          "--no-progress", "--overlays", "0", "--depth-grouping-steps", "split_merge"]) == 0
+    m2 = json.loads((tmp_path / "ev2" / "metrics.json").read_text())["depth_grouping"]
+    assert m2["n_grown_px"] == 0 and m2["n_seeded"] == 0 and m2["config"]["seed_min_probability"] is None

@@ -40,6 +40,11 @@ def test_outputs_at_640x480(weights):
     assert res.instance_map.shape == (480, 640) and res.instance_map.dtype == np.int32
     assert res.class_map.max() < 5
     assert np.all((res.confidence >= 0.2) & (res.confidence <= 1.0))  # max of 5 softmax values >= 1/5
+    # p(apple) against a plain softmax of the same logits (float32 tolerances)
+    probs = torch.softmax(raw["semantic"][0].double(), dim=0).numpy()
+    assert res.apple_probability is not None and res.apple_probability.dtype == np.float32
+    np.testing.assert_allclose(res.apple_probability, probs[int(PixelClass.APPLE)], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(res.confidence, probs.max(axis=0), rtol=1e-4, atol=1e-6)
     for inst in res.instances:
         assert inst.mask.shape == (480, 640) and inst.mask.dtype == bool
         assert np.array_equal(inst.mask, res.instance_map == inst.id)

@@ -10,10 +10,12 @@ import pytest
 from perception_synth import intrinsics, sphere_scene
 from pomona.common.messages import PixelClass
 from pomona.services.perception.depth_grouping import (
+    STEP_SETS,
     DepthGroupingConfig,
     DepthGroupingError,
     depth_for_grouping,
     regroup_with_depth,
+    step_set,
 )
 from pomona.services.perception.masks import Segmentation
 from pomona.services.perception.pipeline import PerceptionConfig, run_scene_update
@@ -102,6 +104,57 @@ def test_an_apple_grows_over_its_own_pixels_labelled_leaves_but_not_over_a_leaf_
     assert plain.class_map is None and np.array_equal(off.class_map, model_cls)
 
 
+def _unsure_model(truth: np.ndarray, p_inner: float = 0.35) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What a model unsure of apple 0 gives: all leaves, no instance, p(apple) = ``p_inner`` on the apple's
+    inner pixels (within 0.6 of its image radius of its centroid) and 0.05 elsewhere."""
+    ys, xs = np.nonzero(truth == 0)
+    r_px = np.sqrt(ys.size / np.pi)
+    row, col = np.indices(truth.shape)
+    inner = (truth == 0) & ((row - ys.mean()) ** 2 + (col - xs.mean()) ** 2 <= (0.6 * r_px) ** 2)
+    p = np.full(truth.shape, 0.05, np.float32)
+    p[inner] = p_inner
+    return np.full(truth.shape, int(PixelClass.LEAVES), np.uint8), np.full(truth.shape, -1, np.int32), p
+
+
+def test_an_apple_the_model_was_unsure_of_is_seeded_from_depth_and_grown():
+    frame, _, truth = _scene([BIG])
+    cls, inst, p = _unsure_model(truth)
+    d = depth_for_grouping(frame.depth, frame.depth_scale_m)
+    g = regroup_with_depth(inst, {}, d, frame.intrinsics, class_map=cls, apple_probability=p)
+    assert g.n_seeded == 1 and set(np.unique(g.instance_map).tolist()) == {-1, 0}
+    assert _best_iou(g.instance_map == 0, truth) > 0.95  # the seed, grown over the apple's leaves pixels
+    assert g.scores == {0: pytest.approx(DepthGroupingConfig().seed_score_factor * 0.35)}
+    assert g.class_map is not None and np.array_equal(g.class_map == PixelClass.APPLE, g.instance_map == 0)
+    # below the seed probability, without the probability, or with the step off: nothing
+    for kw in ({"apple_probability": np.where(p > 0.1, 0.25, p).astype(np.float32)}, {},
+               {"apple_probability": p, "cfg": DepthGroupingConfig(seed_min_probability=None)}):
+        cfg = kw.pop("cfg", DepthGroupingConfig())
+        r = regroup_with_depth(inst, {}, d, frame.intrinsics, cfg, class_map=cls, **kw)
+        assert r.n_seeded == 0 and not (r.instance_map >= 0).any(), kw
+
+
+def test_no_seed_where_the_background_shows_through_the_sphere_or_on_hard_pixels_or_a_plane():
+    frame, _, truth = _scene([BIG])
+    cls, inst, p = _unsure_model(truth)
+    # a leaf shaped like the apple's cap, and the wall seen around it where the apple's body would be
+    hollow = frame.depth.copy()
+    hollow[(truth == 0) & (p < 0.1)] = 1600
+    d = depth_for_grouping(hollow, frame.depth_scale_m)
+    g = regroup_with_depth(inst, {}, d, frame.intrinsics, class_map=cls, apple_probability=p)
+    assert g.n_seeded == 0 and not (g.instance_map >= 0).any()
+    # the real apple, but labelled branch: a hard obstacle is never taken
+    d = depth_for_grouping(frame.depth, frame.depth_scale_m)
+    hard = np.full(cls.shape, int(PixelClass.BRANCH), np.uint8)
+    g = regroup_with_depth(inst, {}, d, frame.intrinsics, class_map=hard, apple_probability=p)
+    assert g.n_seeded == 0 and np.array_equal(g.class_map, hard)
+    # a flat patch (a wall 0.6 m away) with the same probability
+    flat, _, _ = _scene([], seed=1)
+    flat = dataclasses.replace(flat, depth=np.full_like(flat.depth, 600))
+    g = regroup_with_depth(inst, {}, depth_for_grouping(flat.depth, 0.001), frame.intrinsics, class_map=cls,
+                           apple_probability=p)
+    assert g.n_seeded == 0
+
+
 def test_right_instances_stay_as_they_are():
     """Separate apples, touching apples in separate instances and a lone apple: nothing split or merged."""
     far_apart = (np.array([0.2, -0.05, 0.7]), 0.035)
@@ -113,16 +166,46 @@ def test_right_instances_stay_as_they_are():
     assert g.scores == {0: 0.9, 1: 0.8, 2: 0.7}
 
 
-def test_without_depth_nothing_changes():
+def test_without_depth_nothing_changes_but_the_score():
     frame, _, truth = _scene([BIG, SMALL_BESIDE])
     merged = np.where(truth >= 0, 0, -1).astype(np.int32)
     frame = dataclasses.replace(frame, depth=np.zeros_like(frame.depth))
     g = _regroup(frame, merged, {0: 0.5})
     assert (g.n_split, g.n_merged) == (0, 0)
-    assert np.array_equal(g.instance_map, merged) and g.scores == {0: 0.5}
+    # no sphere confirms the instance: its score is lowered, nothing else changes
+    assert np.array_equal(g.instance_map, merged) and g.scores == {0: 0.5 * DepthGroupingConfig().unconfirmed_score_factor}
     empty = regroup_with_depth(np.full(merged.shape, -1, np.int32), {}, np.zeros(merged.shape, np.float32),
                                frame.intrinsics)
     assert empty.scores == {} and not (empty.instance_map >= 0).any()
+
+
+def test_instances_no_apple_like_sphere_confirms_rank_lower():
+    """A flat patch labelled apple (a leaf, a box) and a real apple: only the apple keeps its score."""
+    frame, _, truth = _scene([BIG])
+    depth = frame.depth.copy()
+    flat = np.zeros(truth.shape, bool)
+    flat[40:100, 40:100] = True
+    depth[flat] = 500  # a flat patch 0.5 m away
+    inst = truth.copy()
+    inst[flat] = 1
+    g = regroup_with_depth(inst, {0: 0.6, 1: 0.9}, depth_for_grouping(depth, frame.depth_scale_m), frame.intrinsics)
+    factor = DepthGroupingConfig().unconfirmed_score_factor
+    assert g.scores == {0: pytest.approx(0.6), 1: pytest.approx(0.9 * factor)}
+    off = regroup_with_depth(inst, {0: 0.6, 1: 0.9}, depth_for_grouping(depth, frame.depth_scale_m), frame.intrinsics,
+                             DepthGroupingConfig(unconfirmed_score_factor=1.0))
+    assert off.scores == {0: pytest.approx(0.6), 1: pytest.approx(0.9)}
+
+
+def test_named_step_sets():
+    base = DepthGroupingConfig()
+    assert step_set("all") == base and base.seed_min_probability is not None and base.grow_onto_background
+    sets = {name: step_set(name) for name in STEP_SETS}
+    assert sets["grow_leaves"].seed_min_probability is None and not sets["grow_leaves"].grow_onto_background
+    assert sets["grow_leaves"].grow_onto_leaves and not sets["split_merge"].grow_onto_leaves
+    assert sets["grow_leaves_background"].grow_onto_background and sets["grow_leaves_background"].seed_min_probability is None
+    assert base.unconfirmed_score_factor < 1 and all(sets[n].unconfirmed_score_factor == 1 for n in STEP_SETS[:-1])
+    with pytest.raises(ValueError, match="expected one of"):
+        step_set("everything")
 
 
 def test_bad_inputs_are_refused_with_what_was_expected():
@@ -143,6 +226,11 @@ def test_bad_inputs_are_refused_with_what_was_expected():
         DepthGroupingConfig(min_points=3)
     with pytest.raises(ValueError, match="max_parts"):
         DepthGroupingConfig(max_parts=0)
+    with pytest.raises(DepthGroupingError, match=r"apple_probability: expected floats of shape \(48, 64\)"):
+        regroup_with_depth(ok_map, {}, ok_depth, intr, class_map=np.zeros((48, 64), np.uint8),
+                           apple_probability=np.zeros((48, 63), np.float32))
+    with pytest.raises(ValueError, match="seed_min_probability must be in"):
+        DepthGroupingConfig(seed_min_probability=1.5)
 
 
 def test_the_scene_update_splits_the_model_instances_but_not_the_oracle_ones():

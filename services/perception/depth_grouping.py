@@ -1,5 +1,6 @@
 """Apple instances checked against depth: split a mask that holds two apples, merge the masks of one apple,
-and give an apple back its own pixels that the model labelled leaves.
+give an apple back its own pixels that the model labelled leaves or background, and find the apples the model
+was unsure of.
 
 The model groups apple pixels in the image alone (centre heatmap and offsets, ``infer.group_instances``).
 Where two apples touch, it often gives the smaller one's pixels to its neighbour (the thesis's "merged
@@ -19,14 +20,27 @@ lies on one sphere:
   points lie on the larger one's sphere (within ``tau``) and its mean point is within
   ``merge_max_centre_r`` radii of that sphere's centre.
 * **grow** (when the class map is given and ``grow_onto_leaves``): the model labels part of many apples
-  as leaves, green ones and partly hidden ones above all. Each fitted instance, largest first, takes the
-  leaves pixels in no instance whose points lie on its sphere (within ``tau``) and whose viewing rays
+  as leaves, green ones and partly hidden ones above all, and as background at the image border. Each
+  fitted instance, largest first, takes the leaves pixels (and, with ``grow_onto_background``, the
+  background pixels) in no instance whose points lie on its sphere (within ``tau``) and whose viewing rays
   pass within its radius of its centre: they are the apple's own surface. A leaf in front of the apple
   lies off the sphere, and one behind it cannot be seen through it. Those pixels become APPLE in the
-  class map. Only leaves (a soft obstacle) are taken, so no hard obstacle is ever removed.
+  class map. Only leaves (a soft obstacle) and background are taken, so no hard obstacle is ever removed.
+* **seed** (when the class map and the model's apple probability are given and ``seed_min_probability``
+  is set): pixels whose p(apple) is at least ``seed_min_probability`` (below the class threshold, so
+  labelled leaves or background), in no instance, form 8-connected components. A component with
+  ``min_points`` valid-depth points becomes a new apple when its sphere fit is apple-like, fits within
+  ``seed_max_rms_m``, and nothing is seen *through* the sphere: of the valid-depth pixels whose rays pass
+  within ``seed_disc_r`` radii of its centre, at most ``seed_max_see_through`` lie behind its front surface
+  (by more than ``tau``). A curved leaf can fit a sphere, but the leaves behind it show through where the
+  solid apple would be. A seed scores ``seed_score_factor`` times its mean p(apple), which ranks it below
+  the model's confident apples, and then grows like the others (after them).
 
 Split parts other than the first (the one on the instance's own sphere) get the instance's score times
-``split_score_factor``; a merged instance keeps the higher score. Pure numpy and OpenCV, on the
+``split_score_factor``; a merged instance keeps the higher score. An instance that no apple-like sphere
+confirms (too few valid-depth points, or a fit whose radius had to be clamped) has its score multiplied by
+``unconfirmed_score_factor``: on the validation frames, 179 of 197 instances matching no apple had no such
+fit, against 18 of 164 that matched one. Pure numpy and OpenCV, on the
 instances' bounding boxes; points are in the camera optical frame (``docs/FRAMES.md``).
 
 The thresholds were set against the twin's D435i depth model (``pomona.sim.noise``: independent noise per
@@ -36,7 +50,7 @@ neighbouring pixels and has more holes on dark or shiny surfaces; that has not b
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -64,6 +78,14 @@ class DepthGroupingConfig:
     merge_on_sphere_fraction: float = 0.7
     merge_max_centre_r: float = 1.5
     grow_onto_leaves: bool = True
+    grow_onto_background: bool = True  # the grow step also takes pixels labelled background
+    # seed step (needs the apple probability): None turns it off
+    seed_min_probability: float | None = 0.3
+    seed_max_rms_m: float = 0.002
+    seed_disc_r: float = 0.8  # the see-through test looks at rays within this many radii of the centre
+    seed_max_see_through: float = 0.03
+    seed_score_factor: float = 0.5  # a seed's score: this times its mean apple probability
+    unconfirmed_score_factor: float = 0.5  # the score of an instance that no apple-like sphere confirms, times this
     # a lighter fit than the apple estimate's (fewer points and iterations): the same validation AP50, 0.6x the time
     fit: ap.RobustFitConfig = field(default_factory=lambda: ap.RobustFitConfig(
         max_points=400, max_refine_points=500, gauss_newton_iterations=8))
@@ -78,6 +100,12 @@ class DepthGroupingConfig:
             raise ValueError("min_split_fraction must be in [0, 1) and merge_on_sphere_fraction in (0, 1]")
         if self.max_parts < 1 or not 0 <= self.split_score_factor <= 1:
             raise ValueError("max_parts must be >= 1 and split_score_factor in [0, 1]")
+        if self.seed_min_probability is not None and not 0 < self.seed_min_probability < 1:
+            raise ValueError(f"seed_min_probability must be in (0, 1) or None, got {self.seed_min_probability}")
+        if not (self.seed_max_rms_m > 0 and 0 < self.seed_disc_r <= 1 and 0 <= self.seed_max_see_through <= 1
+                and 0 <= self.seed_score_factor <= 1 and 0 <= self.unconfirmed_score_factor <= 1):
+            raise ValueError("seed_max_rms_m must be > 0, seed_disc_r in (0, 1], seed_max_see_through, "
+                             "seed_score_factor and unconfirmed_score_factor in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -87,7 +115,8 @@ class DepthGroupingResult:
     n_split: int  # parts added by splitting
     n_merged: int  # instances joined into another
     class_map: np.ndarray | None = None  # the input's, with the grown pixels APPLE (None when none was given)
-    n_grown_px: int = 0  # leaves pixels that became apple
+    n_grown_px: int = 0  # leaves (and background) pixels that became apple
+    n_seeded: int = 0  # instances found by the seed step
 
 
 @dataclass
@@ -216,32 +245,46 @@ def _merge(parts: list[_Part], fx: float, cfg: DepthGroupingConfig, rng: np.rand
     return n_merged
 
 
-def _grow(out: np.ndarray, class_map: np.ndarray, parts: list[_Part], depth_m: np.ndarray, intr: CameraIntrinsics,
-          cfg: DepthGroupingConfig) -> int:
-    """The grow step (module docstring), in place on ``out`` (instance ids) and ``class_map``; returns pixels taken."""
-    rx, ry = ray_grid(intr)
-    h, w = out.shape
+def _outline_box(fit: ap.SphereFit, intr: CameraIntrinsics, shape: tuple[int, int]) -> tuple[slice, slice] | None:
+    """The image box of the sphere's outline (its angular radius seen from the camera, with margin), or None."""
+    c, r = fit.centre_m, fit.radius_m
+    if c[2] <= r:
+        return None
     fx, fy = float(intr.fx), float(intr.fy)
-    leaves = int(PixelClass.LEAVES)
+    half_px = 1.1 * max(fx, fy) * r / (c[2] - r)
+    u, v = fx * c[0] / c[2] + float(intr.cx), fy * c[1] / c[2] + float(intr.cy)
+    h, w = shape
+    x0, x1 = max(0, int(u - half_px)), min(w, int(u + half_px) + 1)
+    y0, y1 = max(0, int(v - half_px)), min(h, int(v + half_px) + 1)
+    return None if x1 <= x0 or y1 <= y0 else (slice(y0, y1), slice(x0, x1))
+
+
+def _rays(rx: np.ndarray, ry: np.ndarray, box: tuple[slice, slice], yy: np.ndarray, xx: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 viewing rays (z = 1) of the given pixels of ``box``."""
+    return np.stack([rx[box][yy, xx], ry[box][yy, xx], np.ones(yy.size, np.float32)], axis=1).astype(np.float64)
+
+
+def _grow(out: np.ndarray, class_map: np.ndarray, parts: list[_Part], indices: list[int], depth_m: np.ndarray,
+          intr: CameraIntrinsics, cfg: DepthGroupingConfig) -> int:
+    """The grow step (module docstring) for ``parts[indices]``, largest first, in place on ``out`` (instance ids)
+    and ``class_map``; returns pixels taken."""
+    rx, ry = ray_grid(intr)
+    fx = float(intr.fx)
     n_grown = 0
-    for i in sorted(range(len(parts)), key=lambda k: -parts[k].ys.size):
+    for i in sorted(indices, key=lambda k: -parts[k].ys.size):
         fit = parts[i].fit
-        if fit is None or fit.centre_m[2] <= fit.radius_m:
+        box = None if fit is None else _outline_box(fit, intr, out.shape)
+        if fit is None or box is None:
             continue
         c, r = fit.centre_m, fit.radius_m
-        # the image box of the sphere's outline (its angular radius seen from the camera, with margin)
-        half_px = 1.1 * max(fx, fy) * r / (c[2] - r)
-        u, v = fx * c[0] / c[2] + float(intr.cx), fy * c[1] / c[2] + float(intr.cy)
-        x0, x1 = max(0, int(u - half_px)), min(w, int(u + half_px) + 1)
-        y0, y1 = max(0, int(v - half_px)), min(h, int(v + half_px) + 1)
-        if x1 <= x0 or y1 <= y0:
-            continue
-        box = (slice(y0, y1), slice(x0, x1))
-        z_box = depth_m[box]
-        yy, xx = np.nonzero((out[box] < 0) & (class_map[box] == leaves) & np.isfinite(z_box) & (z_box > 0))
+        z_box, cls_box = depth_m[box], class_map[box]
+        takeable = cls_box == int(PixelClass.LEAVES)
+        if cfg.grow_onto_background:
+            takeable |= cls_box == int(PixelClass.BACKGROUND)
+        yy, xx = np.nonzero((out[box] < 0) & takeable & np.isfinite(z_box) & (z_box > 0))
         if yy.size == 0:
             continue
-        ray = np.stack([rx[box][yy, xx], ry[box][yy, xx], np.ones(yy.size, np.float32)], axis=1).astype(np.float64)
+        ray = _rays(rx, ry, box, yy, xx)
         pts = ray * z_box[yy, xx][:, None]
         unit = ray / np.linalg.norm(ray, axis=1, keepdims=True)
         ray_to_centre = np.linalg.norm(c - (unit @ c)[:, None] * unit, axis=1)
@@ -251,6 +294,93 @@ def _grow(out: np.ndarray, class_map: np.ndarray, parts: list[_Part], depth_m: n
             class_map[box][yy[take], xx[take]] = int(PixelClass.APPLE)
             n_grown += int(np.count_nonzero(take))
     return n_grown
+
+
+def _see_through_fraction(fit: ap.SphereFit, depth_m: np.ndarray, intr: CameraIntrinsics,
+                          cfg: DepthGroupingConfig) -> float:
+    """Of the valid depth pixels whose rays pass within ``seed_disc_r`` radii of the sphere's centre, the
+    fraction seen farther than the sphere's front surface (by more than ``tau``): 0 for a solid apple, which
+    nothing behind can be seen through; 1 when there are no such pixels."""
+    box = _outline_box(fit, intr, depth_m.shape)
+    if box is None:
+        return 1.0
+    c, r = fit.centre_m, fit.radius_m
+    z_box = depth_m[box]
+    yy, xx = np.nonzero(np.isfinite(z_box) & (z_box > 0))
+    rx, ry = ray_grid(intr)
+    ray = _rays(rx, ry, box, yy, xx)
+    norm = np.linalg.norm(ray, axis=1)
+    unit = ray / norm[:, None]
+    t = unit @ c
+    d_perp = np.linalg.norm(c - t[:, None] * unit, axis=1)
+    inside = d_perp <= cfg.seed_disc_r * r
+    if not inside.any():
+        return 1.0
+    front = t[inside] - np.sqrt(np.maximum(r * r - d_perp[inside] ** 2, 0.0))  # along the ray, metres
+    seen = z_box[yy[inside], xx[inside]] * norm[inside]
+    return float(np.mean(seen > front + _tau_m(c[None, :], float(intr.fx), cfg)))
+
+
+def _seed(out: np.ndarray, class_map: np.ndarray, apple_probability: np.ndarray, depth_m: np.ndarray,
+          intr: CameraIntrinsics, cfg: DepthGroupingConfig, rng: np.random.Generator) -> list[_Part]:
+    """The seed step (module docstring): apples the model was unsure of, confirmed by their depth. Returns the
+    new parts (fitted); ``out`` and ``class_map`` are not changed here."""
+    thr = cfg.seed_min_probability
+    if thr is None:
+        return []
+    # never a hard class: leaves, apple (in no instance) and background pixels only
+    cand = ((apple_probability >= thr) & (out < 0) & (class_map != int(PixelClass.BRANCH))
+            & (class_map != int(PixelClass.METAL_WIRE)))
+    rows, cols = np.flatnonzero(cand.any(axis=1)), np.flatnonzero(cand.any(axis=0))
+    if rows.size == 0:
+        return []
+    oy, ox = int(rows[0]), int(cols[0])  # the components are found in the candidates' bounding box
+    crop = cand[oy:int(rows[-1]) + 1, ox:int(cols[-1]) + 1].astype(np.uint8)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(crop, connectivity=8)
+    rx, ry = ray_grid(intr)
+    fx = float(intr.fx)
+    found: list[_Part] = []
+    for k in np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= cfg.min_points).tolist():
+        if k == 0:  # the pixels that are no candidate
+            continue
+        x0, y0, w, h = (int(v) for v in stats[k, :4])
+        ys, xs = np.nonzero(labels[y0:y0 + h, x0:x0 + w] == k)
+        ys, xs = ys + (y0 + oy), xs + (x0 + ox)
+        z = depth_m[ys, xs]
+        has = np.isfinite(z) & (z > 0)
+        if np.count_nonzero(has) < cfg.min_points:
+            continue
+        zz = z[has].astype(np.float64)
+        pts = np.stack([rx[ys[has], xs[has]] * zz, ry[ys[has], xs[has]] * zz, zz], axis=1)
+        fit = _fit(pts, fx, cfg, rng)
+        if fit is None or fit.rms_m > cfg.seed_max_rms_m:
+            continue
+        if _see_through_fraction(fit, depth_m, intr, cfg) > cfg.seed_max_see_through:
+            continue
+        score = cfg.seed_score_factor * float(np.mean(apple_probability[ys, xs]))
+        found.append(_Part(ys, xs, pts, has, score, fit))
+    return found
+
+
+STEP_SETS = ("split_merge", "grow_leaves", "grow_leaves_background", "all")
+"""Named sets of steps, for comparisons, each adding to the one before: split and merge only; the grow step onto
+leaves (as session 15 shipped it); growing onto background pixels too; and everything, with the seed step and the
+scores of unconfirmed instances lowered (the default)."""
+
+
+def step_set(name: str, base: DepthGroupingConfig | None = None) -> DepthGroupingConfig:
+    """``base`` (default ``DepthGroupingConfig()``) with only the steps of the named set (:data:`STEP_SETS`)."""
+    base = base or DepthGroupingConfig()
+    if name not in STEP_SETS:
+        raise ValueError(f"depth grouping step set: expected one of {STEP_SETS}, got {name!r}")
+    if name == "all":
+        return base
+    leaves_only = replace(base, grow_onto_background=False, seed_min_probability=None, unconfirmed_score_factor=1.0)
+    if name == "grow_leaves":
+        return leaves_only
+    if name == "split_merge":
+        return replace(leaves_only, grow_onto_leaves=False)
+    return replace(leaves_only, grow_onto_background=True)
 
 
 def depth_for_grouping(depth: np.ndarray, depth_scale_m: float, limits: DepthLimits | None = None) -> np.ndarray:
@@ -277,21 +407,28 @@ def check_inputs(instance_map: np.ndarray, depth_m: np.ndarray, intr: CameraIntr
 
 def regroup_with_depth(instance_map: np.ndarray, scores: dict[int, float], depth_m: np.ndarray,
                        intr: CameraIntrinsics, cfg: DepthGroupingConfig = DepthGroupingConfig(),
-                       seed: int = 0, class_map: np.ndarray | None = None) -> DepthGroupingResult:
-    """Split, merge and grow apple instances by their depth (see the module docstring).
+                       seed: int = 0, class_map: np.ndarray | None = None,
+                       apple_probability: np.ndarray | None = None) -> DepthGroupingResult:
+    """Split, merge, grow and seed apple instances by their depth (see the module docstring).
 
     ``instance_map``: int (H, W), -1 none; ``scores``: instance id -> score (missing ids score 1);
     ``depth_m``: float (H, W) metres, 0 or non-finite where invalid (range limits already applied);
-    ``class_map``: uint8 (H, W) PixelClass, needed for the grow step (not changed: the result has a copy).
+    ``class_map``: uint8 (H, W) PixelClass, needed for the grow and seed steps (not changed: the result has a
+    copy); ``apple_probability``: float (H, W), the model's p(apple), needed for the seed step.
     """
     check_inputs(instance_map, depth_m, intr)
     if class_map is not None and (class_map.shape != instance_map.shape or class_map.dtype != np.uint8):
         raise DepthGroupingError(f"class_map: expected uint8 of shape {instance_map.shape}, got {class_map.dtype} "
                                  f"{class_map.shape}")
+    if apple_probability is not None and (apple_probability.shape != instance_map.shape
+                                          or apple_probability.dtype.kind != "f"):
+        raise DepthGroupingError(f"apple_probability: expected floats of shape {instance_map.shape}, got "
+                                 f"{apple_probability.dtype} {apple_probability.shape}")
     out = np.full(instance_map.shape, -1, np.int32)
     classes = None if class_map is None else class_map.copy()
     ys_all, xs_all = np.nonzero(instance_map >= 0)
-    if ys_all.size == 0:
+    seeding = classes is not None and apple_probability is not None and cfg.seed_min_probability is not None
+    if ys_all.size == 0 and not seeding:
         return DepthGroupingResult(out, {}, 0, 0, classes)
     rng = np.random.default_rng(seed)
     rx, ry = ray_grid(intr)
@@ -325,19 +462,33 @@ def regroup_with_depth(instance_map: np.ndarray, scores: dict[int, float], depth
     new_scores: dict[int, float] = {}
     for i, p in enumerate(parts):
         out[p.ys, p.xs] = i
-        new_scores[i] = p.score
-    n_grown = _grow(out, classes, parts, depth_m, intr, cfg) if classes is not None and cfg.grow_onto_leaves else 0
-    return DepthGroupingResult(out, new_scores, n_split, n_merged, classes, n_grown)
+        new_scores[i] = p.score * (1.0 if p.fit is not None else cfg.unconfirmed_score_factor)
+    n_grown = n_seeded = 0
+    if classes is not None and cfg.grow_onto_leaves:
+        n_grown = _grow(out, classes, parts, list(range(len(parts))), depth_m, intr, cfg)
+    if seeding and classes is not None and apple_probability is not None:
+        seeds = _seed(out, classes, apple_probability, depth_m, intr, cfg, rng)
+        first = len(parts)
+        for i, p in enumerate(seeds, start=first):
+            out[p.ys, p.xs] = i
+            classes[p.ys, p.xs] = int(PixelClass.APPLE)
+            new_scores[i] = p.score
+        parts.extend(seeds)
+        n_seeded = len(seeds)
+        if cfg.grow_onto_leaves:
+            n_grown += _grow(out, classes, parts, list(range(first, len(parts))), depth_m, intr, cfg)
+    return DepthGroupingResult(out, new_scores, n_split, n_merged, classes, n_grown, n_seeded)
 
 
 def regroup_frame(class_map: np.ndarray, instance_map: np.ndarray, scores: dict[int, float], depth: np.ndarray,
                   depth_scale_m: float, intr: CameraIntrinsics, cfg: DepthGroupingConfig = DepthGroupingConfig(),
-                  limits: DepthLimits | None = None, seed: int = 0) -> DepthGroupingResult:
+                  limits: DepthLimits | None = None, seed: int = 0,
+                  apple_probability: np.ndarray | None = None) -> DepthGroupingResult:
     """:func:`regroup_with_depth` on what a frame or a dataset sample carries: a raw integer depth image (range
     ``limits`` applied) and the class map, so the result's ``class_map`` is always set."""
     return regroup_with_depth(instance_map, scores, depth_for_grouping(depth, depth_scale_m, limits), intr, cfg,
-                              seed=seed, class_map=class_map)
+                              seed=seed, class_map=class_map, apple_probability=apple_probability)
 
 
-__all__ = ["DepthGroupingConfig", "DepthGroupingError", "DepthGroupingResult", "check_inputs", "depth_for_grouping",
-           "regroup_frame", "regroup_with_depth"]
+__all__ = ["STEP_SETS", "DepthGroupingConfig", "DepthGroupingError", "DepthGroupingResult", "check_inputs",
+           "depth_for_grouping", "regroup_frame", "regroup_with_depth", "step_set"]

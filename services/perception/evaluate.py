@@ -10,10 +10,10 @@ Images wider than ``--max-width`` (default 640, the D435i stream) are downscaled
 nearest-neighbour: the model is trained at the 640x480 camera's scale (the thesis samples are 1280x720).
 
 Samples that carry depth (twin datasets made by ``pomona dataset generate``) have their apple instances
-split, merged and grown over leaves pixels by depth (``depth_grouping``), as the scene update does, unless
-``--no-depth-grouping``. The apple figures of the model alone (its 2D grouping, its class map) are then
+regrouped by depth (``depth_grouping``: split, merged, grown over leaves and background pixels, seeded, and
+rescored; ``--depth-grouping-steps`` picks the steps), as the scene update does, unless ``--no-depth-grouping``. The apple figures of the model alone (its 2D grouping, its class map) are then
 kept under ``apple_2d_grouping``, and ``depth_grouping`` says how many images had depth, how many
-instances were split and merged and how many pixels were grown.
+instances were split, merged and seeded and how many pixels were grown.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import json
 import os
 import sys
 import time
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import cv2
@@ -31,7 +32,13 @@ from pomona.common.messages import PixelClass
 from pomona.services.perception.backends import BACKENDS
 from pomona.services.perception.datasets import LabeledSample, open_dataset, resize_sample
 from pomona.services.perception.deproject import DepthLimits
-from pomona.services.perception.depth_grouping import DepthGroupingConfig, DepthGroupingResult, regroup_frame
+from pomona.services.perception.depth_grouping import (
+    STEP_SETS,
+    DepthGroupingConfig,
+    DepthGroupingResult,
+    regroup_frame,
+    step_set,
+)
 from pomona.services.perception.infer import SegmentationResult, Segmenter
 from pomona.services.perception.metrics import AP_CLASSES, SegmentationEvaluator
 
@@ -104,7 +111,8 @@ def format_table(metrics: dict) -> str:
     dg, flat = metrics.get("depth_grouping") or {}, metrics.get("apple_2d_grouping")
     if flat is not None:
         lines.append(f"apple instances split / merged by depth in {dg.get('n_images_with_depth')} images: "
-                     f"{dg.get('n_split')} / {dg.get('n_merged')}, {dg.get('n_grown_px')} leaves pixels grown; "
+                     f"{dg.get('n_split')} / {dg.get('n_merged')}, {dg.get('n_grown_px')} leaves and background pixels grown, "
+                     f"{dg.get('n_seeded')} apples seeded; "
                      f"the model alone: apple AP50 {f(flat['apple_instance_ap50'])}, touching "
                      f"{f(flat['apple_touching_ap50'])}, apple IoU {f(flat['iou']['apple'])}")
     for name, row in THESIS_TABLES.items():
@@ -114,13 +122,13 @@ def format_table(metrics: dict) -> str:
 
 def _depth_regrouped(res: SegmentationResult, s: LabeledSample, cfg: DepthGroupingConfig,
                      limits: DepthLimits) -> tuple[DepthGroupingResult, float] | None:
-    """The sample's apple instances split, merged and grown by its depth, and the ms it took (None without
+    """The sample's apple instances regrouped by its depth, and the ms it took (None without
     depth)."""
     if not cfg.enabled or s.depth is None or s.intrinsics is None:
         return None
     t0 = time.perf_counter()
     g = regroup_frame(res.class_map, res.instance_map, {k.id: k.score for k in res.instances}, s.depth,
-                      s.depth_scale_m, s.intrinsics, cfg, limits)
+                      s.depth_scale_m, s.intrinsics, cfg, limits, apple_probability=res.apple_probability)
     return g, 1e3 * (time.perf_counter() - t0)
 
 
@@ -139,7 +147,7 @@ def evaluate_dataset(segmenter: Segmenter, data: str, fmt: str | None, out_dir: 
     ev_2d = SegmentationEvaluator()  # the model's own grouping, kept apart where depth changed it
     infer_ms: list[float] = []
     grouping_ms: list[float] = []
-    n_split = n_merged = n_grown = 0
+    n_split = n_merged = n_grown = n_seeded = 0
     n = len(ds) if limit is None else min(limit, len(ds))
     for i in tqdm(range(n), desc="evaluate", disable=not progress, file=sys.stderr):
         s = resize_sample(ds[i], max_width)
@@ -154,6 +162,7 @@ def evaluate_dataset(segmenter: Segmenter, data: str, fmt: str | None, out_dir: 
             g, ms = regrouped
             cls_map, inst_map, scores = g.class_map, g.instance_map, g.scores
             n_split, n_merged, n_grown = n_split + g.n_split, n_merged + g.n_merged, n_grown + g.n_grown_px
+            n_seeded += g.n_seeded
             grouping_ms.append(ms)
         ev.add(cls_map, res.confidence, inst_map, scores, s.class_map, s.instance_map)
         if i < n_overlays:
@@ -161,8 +170,9 @@ def evaluate_dataset(segmenter: Segmenter, data: str, fmt: str | None, out_dir: 
                               None if regrouped is None else (res.class_map, res.instance_map))
             cv2.imwrite(str(out / "overlays" / f"{s.name}.png"), cv2.cvtColor(png, cv2.COLOR_RGB2BGR))
     m = ev.result()
-    m["depth_grouping"] = {"enabled": depth_grouping.enabled, "n_images_with_depth": len(grouping_ms),
-                           "n_split": n_split, "n_merged": n_merged, "n_grown_px": n_grown,
+    m["depth_grouping"] = {"enabled": depth_grouping.enabled, "config": asdict(depth_grouping),
+                           "n_images_with_depth": len(grouping_ms),
+                           "n_split": n_split, "n_merged": n_merged, "n_grown_px": n_grown, "n_seeded": n_seeded,
                            "ms_median": float(np.median(grouping_ms)) if grouping_ms else None}
     if grouping_ms:
         flat = ev_2d.result()
@@ -199,6 +209,8 @@ def main(argv: list[str]) -> int:
                    help="per-class threshold override, e.g. metal_wire=0.2 (repeatable)")
     p.add_argument("--no-depth-grouping", action="store_true",
                    help="score the model's 2D apple instances even where the data has depth")
+    p.add_argument("--depth-grouping-steps", choices=STEP_SETS, default="all",
+                   help="which steps of the depth grouping run (depth_grouping.STEP_SETS; default all)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     thresholds = {}
@@ -208,7 +220,7 @@ def main(argv: list[str]) -> int:
     seg = Segmenter(a.weights, device=a.device, thresholds=thresholds, backend=a.backend, num_threads=a.threads)
     m = evaluate_dataset(seg, a.data, a.format, a.out, max_width=a.max_width, n_overlays=a.overlays,
                          limit=a.limit, progress=not a.no_progress,
-                         depth_grouping=DepthGroupingConfig(enabled=not a.no_depth_grouping))
+                         depth_grouping=replace(step_set(a.depth_grouping_steps), enabled=not a.no_depth_grouping))
     print(format_table(m))
     print(f"wrote {Path(a.out) / 'metrics.json'}")
     return 0

@@ -64,6 +64,8 @@ class SegmentationResult:
     instance_map: np.ndarray  # int32 (H, W), apple instance id, -1 none
     instances: list[InstanceMask] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    # float32 (H, W), the softmax probability of APPLE (before the threshold); None where not computed
+    apple_probability: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -164,18 +166,27 @@ def pad_to_multiple(rgb: np.ndarray, m: int = STRIDE_MULTIPLE) -> np.ndarray:
     return cv2.copyMakeBorder(rgb, 0, ph, 0, pw, cv2.BORDER_REFLECT_101)
 
 
-def semantic_from_logits(logits: torch.Tensor, thresholds: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-    """(C, H, W) logits -> (class_map uint8, confidence float32), thresholds applied.
+class Semantic(NamedTuple):
+    class_map: torch.Tensor  # uint8 (H, W), thresholds applied
+    confidence: torch.Tensor  # float32 (H, W), max softmax probability
+    apple_probability: torch.Tensor  # float32 (H, W), softmax probability of APPLE
 
-    confidence = max softmax probability = 1 / sum_c exp(l_c - l_max) (no full softmax needed).
+
+def semantic_from_logits(logits: torch.Tensor, thresholds: np.ndarray) -> Semantic:
+    """(C, H, W) logits -> class map (thresholds applied), confidence and the apple probability.
+
+    confidence = max softmax probability = 1 / sum_c exp(l_c - l_max) (no full softmax needed);
+    p(apple) = exp(l_apple - l_max) * confidence.
     """
     logits = logits.float()
     lmax, cls = logits.max(dim=0)
     e = torch.sub(logits, lmax)  # one temporary, exponentiated in place
-    conf = e.exp_().sum(dim=0).reciprocal_()
+    e.exp_()
+    conf = e.sum(dim=0).reciprocal_()
+    p_apple = e[int(PixelClass.APPLE)].mul_(conf)
     thr = torch.from_numpy(thresholds)[cls]
     cls = cls.masked_fill_(conf < thr, 0)
-    return cls.to(torch.uint8), conf
+    return Semantic(cls.to(torch.uint8), conf, p_apple)
 
 
 def find_centres(heat_logits: torch.Tensor, params: GroupingParams) -> tuple[torch.Tensor, torch.Tensor]:
@@ -295,7 +306,7 @@ def postprocess(
     """Raw network outputs of ONE image (batch dim 1) -> SegmentationResult cropped to ``size_hw``."""
     h, w = size_hw
     logits = outputs["semantic"][0, :, :h, :w]
-    class_map, conf = semantic_from_logits(logits, thresholds)
+    class_map, conf, p_apple = semantic_from_logits(logits, thresholds)
     hh = round(outputs["heatmap"].shape[-2] * h / outputs["semantic"].shape[-2])
     ww = round(outputs["heatmap"].shape[-1] * w / outputs["semantic"].shape[-1])
     heat = outputs["heatmap"][0, :, :hh, :ww]
@@ -306,6 +317,7 @@ def postprocess(
         confidence=conf.numpy().astype(np.float32, copy=False),
         instance_map=instance_map,
         instances=instances,
+        apple_probability=p_apple.numpy().astype(np.float32, copy=False),
     )
 
 

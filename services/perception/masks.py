@@ -34,6 +34,7 @@ class Segmentation:
     confidence: np.ndarray | None = None
     source: str = "model"
     instance_scores: dict[int, float] | None = None  # the model's score per apple instance, if it gives one
+    apple_probability: np.ndarray | None = None  # float32 HxW, the model's p(apple) before its threshold, if given
 
     def __post_init__(self) -> None:
         cm, im = self.class_map, self.instance_map
@@ -45,6 +46,8 @@ class Segmentation:
             raise SegmentationError(f"class_map values must be PixelClass (0..{max(PixelClass)}), max is {int(cm.max())}")
         if self.confidence is not None and self.confidence.shape != cm.shape:
             raise SegmentationError(f"confidence must have shape {cm.shape}, got {self.confidence.shape}")
+        if self.apple_probability is not None and self.apple_probability.shape != cm.shape:
+            raise SegmentationError(f"apple_probability must have shape {cm.shape}, got {self.apple_probability.shape}")
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -57,6 +60,7 @@ def as_segmentation(result: Any, source: str = "model") -> Segmentation:
         if not hasattr(result, name):
             raise SegmentationError(f"a segmentation result needs a {name!r} attribute; {type(result).__name__} has none")
     conf = getattr(result, "confidence", None)
+    p_apple = getattr(result, "apple_probability", None)
     scores = None
     instances = getattr(result, "instances", None)
     if instances:  # infer.InstanceMask(id, mask, score)
@@ -67,6 +71,7 @@ def as_segmentation(result: Any, source: str = "model") -> Segmentation:
         confidence=None if conf is None else np.asarray(conf, dtype=np.float32),
         source=source,
         instance_scores=scores or None,
+        apple_probability=None if p_apple is None else np.asarray(p_apple, dtype=np.float32),
     )
 
 

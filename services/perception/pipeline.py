@@ -2,7 +2,7 @@
 
 ``run_scene_update(frame, segmentation, config)`` does the thesis's mask creation, points
 projection and point-cloud segmentation (sections 5.2.4-5.2.6), with per-stage timings. Before the
-masks, the model's apple instances are split, merged and grown by depth (``depth_grouping.py``). It
+masks, the model's apple instances are regrouped by depth (``depth_grouping.py``: split, merge, grow, seed). It
 never touches zenoh; ``service.py`` is the thin shell around it and ``bench/perception.py``
 calls it in-process.
 """
@@ -74,7 +74,7 @@ class PerceptionConfig:
     # thesis (the planner ignores it; the label image still carries it)
     cloud_classes: tuple[PixelClass, ...] = (PixelClass.LEAVES, PixelClass.APPLE, PixelClass.BRANCH,
                                              PixelClass.METAL_WIRE)
-    # the model's apple instances split, merged and grown by depth before the masks are built (not in oracle mode)
+    # the model's apple instances regrouped by depth before the masks are built (not in oracle mode)
     depth_grouping: DepthGroupingConfig = field(default_factory=DepthGroupingConfig)
 
     def __post_init__(self) -> None:
@@ -243,10 +243,11 @@ def _on_fitted_apples(xyz_cam: np.ndarray, grp: np.ndarray, detections: list[App
 
 def regroup_segmentation(seg: Segmentation, frame: RgbdFrame, intr: CameraIntrinsics,
                          cfg: PerceptionConfig) -> Segmentation:
-    """``seg`` with its apple instances split, merged and grown by the frame's depth (``depth_grouping``; the
-    leaves pixels an apple grew over are APPLE in its class map). ``intr``: the frame's intrinsics."""
+    """``seg`` with its apple instances regrouped by the frame's depth (``depth_grouping``; the pixels an apple
+    grew over or was seeded from are APPLE in its class map). ``intr``: the frame's intrinsics."""
     g = regroup_frame(seg.class_map, seg.instance_map, seg.instance_scores or {}, frame.depth, frame.depth_scale_m,
-                      intr, cfg.depth_grouping, cfg.depth, seed=cfg.robust.seed + frame.seq)
+                      intr, cfg.depth_grouping, cfg.depth, seed=cfg.robust.seed + frame.seq,
+                      apple_probability=seg.apple_probability)
     return dataclasses.replace(seg, class_map=g.class_map, instance_map=g.instance_map, instance_scores=g.scores)
 
 
