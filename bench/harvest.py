@@ -432,9 +432,15 @@ def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, ord
             with (out / f"{scene}.orchestrator.log").open("w") as fh:
                 proc = subprocess.Popen(cmd, env=stack.env(), stdout=fh, stderr=subprocess.STDOUT)
                 try:
-                    proc.wait(timeout_s)
-                except subprocess.TimeoutExpired:
-                    error = f"timeout after {timeout_s:.0f} s"
+                    deadline = time.monotonic() + timeout_s
+                    while proc.poll() is None:  # a stack service that dies ends the scene now, not at the timeout
+                        if time.monotonic() > deadline:
+                            error = f"timeout after {timeout_s:.0f} s"
+                            break
+                        if stack.exited():
+                            error = f"services exited during the scene: {stack.exited()}"
+                            break
+                        time.sleep(0.5)
                 finally:  # also on an interrupt: never leave an orchestrator behind
                     if proc.poll() is None:
                         proc.terminate()

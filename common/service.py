@@ -37,6 +37,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -271,6 +272,79 @@ def exit_watchdog(name: str, timeout_s: float = 5.0) -> Iterator[None]:
     finally:
         timer.cancel()
         timer.join()  # its thread is gone before the interpreter shuts down
+
+
+class StallWatch:
+    """Writes every thread's stack to stderr once when a watched piece of work runs longer than ``limit_s``
+    or the process's resident memory passes ``rss_limit_mb``: the trace a hang or a runaway allocation
+    otherwise never leaves (an OOM kill prints nothing of the process's own). It only reports; the work
+    goes on. Wrap the work in :meth:`busy`; :meth:`close` stops the watching thread. The watching thread
+    runs Python, so work that holds the GIL throughout is reported when it lets go of it.
+    """
+
+    def __init__(self, name: str, limit_s: float = 30.0, rss_limit_mb: float = 4096.0,
+                 period_s: float = 1.0) -> None:
+        if not (limit_s > 0 and rss_limit_mb > 0 and period_s > 0):
+            raise ValueError(f"StallWatch: limit_s, rss_limit_mb and period_s must be > 0, got {limit_s}, "
+                             f"{rss_limit_mb}, {period_s}")
+        self.name, self.limit_s, self.rss_limit_mb, self.period_s = name, limit_s, rss_limit_mb, period_s
+        self._busy: dict[int, tuple[str, float]] = {}  # thread id -> (what, since), monotonic
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.reports = 0
+        self._rss_reported = False
+        self._stalls_reported: set[tuple[int, float]] = set()
+        self._thread = threading.Thread(target=self._watch, name=f"{name}-stall-watch", daemon=True)
+        self._thread.start()
+
+    @contextmanager
+    def busy(self, what: str) -> Iterator[None]:
+        key = threading.get_ident()
+        with self._lock:
+            self._busy[key] = (what, time.monotonic())
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._busy.pop(key, None)
+
+    def _watch(self) -> None:
+        while not self._stop.wait(self.period_s):
+            now = time.monotonic()
+            with self._lock:
+                stalled = [(k, w, t0) for k, (w, t0) in self._busy.items()
+                           if now - t0 > self.limit_s and (k, t0) not in self._stalls_reported]
+                self._stalls_reported.update((k, t0) for k, _, t0 in stalled)
+            rss = rss_mb()
+            if stalled:
+                what = "; ".join(f"{w} for {now - t0:.0f} s" for _, w, t0 in stalled)
+                self._report(f"busy longer than {self.limit_s:.3g} s: {what} (rss {rss:.0f} MB)")
+            if rss > self.rss_limit_mb and not self._rss_reported:
+                self._rss_reported = True
+                with self._lock:
+                    what = "; ".join(f"{w} for {now - t0:.1f} s" for w, t0 in self._busy.values()) or "nothing watched"
+                self._report(f"resident memory {rss:.0f} MB > {self.rss_limit_mb:.0f} MB, busy: {what}")
+
+    def _report(self, message: str) -> None:
+        self.reports += 1
+        names = {t.ident: t.name for t in threading.enumerate()}
+        stacks = [f"thread {names.get(ident, ident)} (most recent call last):\n" + "".join(traceback.format_stack(frame))
+                  for ident, frame in sys._current_frames().items() if ident != threading.get_ident()]
+        sys.stderr.write(f"pomona {self.name}: {message}; the threads' stacks follow\n" + "\n".join(stacks))
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+
+
+def rss_mb() -> float:
+    """This process's resident memory in MB (Linux /proc; 0 where it cannot be read)."""
+    try:
+        with open("/proc/self/statm", encoding="ascii") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return 0.0
 
 
 def _force_exit(name: str, timeout_s: float) -> None:

@@ -85,3 +85,8 @@ def test_time_toppra_engines_agree_and_bad_input_is_refused():
     spline, _ = topp.spline_through(path)
     with pytest.raises(ValueError, match="increasing"):
         topp.parameterise(spline, np.array([0.0, 0.0, 1.0]), *timing.limits(0.8))
+    # a parameterisation longer than the cap fails before it is sampled, in both engines; at the cap it passes
+    for engine in timing.ENGINES:
+        assert timing.time_toppra(path, 0.8, "x", engine=engine, max_duration_s=0.5 * ours.duration_s) is None
+        capped = timing.time_toppra(path, 0.8, "x", engine=engine, max_duration_s=1.01 * ours.duration_s)
+        assert capped is not None and capped.duration_s == pytest.approx(ours.duration_s, rel=1e-3)

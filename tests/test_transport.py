@@ -31,7 +31,9 @@ from pomona.common.messages import (
 )
 from pomona.common.service import (
     Periodic,
+    StallWatch,
     exit_watchdog,
+    rss_mb,
     run_service,
     service_parser,
     transport_config_from_args,
@@ -644,3 +646,28 @@ def test_a_failing_periodic_task_stops_the_service(monkeypatch: pytest.MonkeyPat
 
     monkeypatch.setenv("POMONA_ZENOH_MULTICAST", "0")
     assert run_service("t", lambda s, k: [Periodic(0.01, boom)], argv) == 1
+
+
+def test_stall_watch_reports_long_work_and_memory_once_with_the_stacks(capsys: pytest.CaptureFixture[str]) -> None:
+    watch = StallWatch("t", limit_s=0.2, rss_limit_mb=1e9, period_s=0.05)
+    try:
+        with watch.busy("a quick job"):
+            pass
+        time.sleep(0.3)
+        assert watch.reports == 0  # finished work is never reported
+        with watch.busy("a slow job"):
+            time.sleep(0.6)
+        err = capsys.readouterr().err
+        assert watch.reports == 1 and "pomona t: busy longer than 0.2 s: a slow job" in err
+        assert "test_stall_watch_reports_long_work" in err  # this thread's stack, at the sleep
+    finally:
+        watch.close()
+    memory = StallWatch("m", limit_s=60.0, rss_limit_mb=1.0, period_s=0.05)  # any process is over 1 MB
+    try:
+        time.sleep(0.4)
+        assert memory.reports == 1 and "resident memory" in capsys.readouterr().err
+    finally:
+        memory.close()
+    assert rss_mb() > 1.0
+    with pytest.raises(ValueError, match="must be > 0"):
+        StallWatch("x", limit_s=0.0)

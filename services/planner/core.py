@@ -385,7 +385,8 @@ class Planner:
         if problem.config.timing == "trapezoid" or len(path) == 2:
             return linear
         for dense in (path, _subdivide(path, 4)):  # a spline through a denser polyline hugs it closer
-            traj = timing.time_toppra(dense, s, label, engine=problem.config.topp_engine)
+            traj = timing.time_toppra(dense, s, label, engine=problem.config.topp_engine,
+                                      max_duration_s=linear.duration_s)
             if traj is not None and traj.duration_s < linear.duration_s and checker.path_free(traj.positions_rad):
                 return traj
         info["toppra_rejected"] = info.get("toppra_rejected", 0) + 1

@@ -41,7 +41,7 @@ from pomona.common.messages import (
     PlanReply,
     PlanRequest,
 )
-from pomona.common.service import exit_watchdog
+from pomona.common.service import StallWatch, exit_watchdog
 from pomona.common.transport import (
     LatchedPublisher,
     TransportConfig,
@@ -85,6 +85,9 @@ class PlannerService:
         # the compiled loops (IK, free-space certificate) are loaded now, not in the first plan request's time
         log.info("compiled loops ready in %.2f s", self.planner.warm_up())
         self._plan_lock = threading.Lock()
+        # a scene build, a checker preparation or a plan far past any request's timeout, or memory running
+        # away, gets every thread's stack in the log (session 16: one planner grew to 20 GB and was killed)
+        self._stall = StallWatch("planner", limit_s=30.0, rss_limit_mb=6144.0)
         self._scene_pub = LatchedPublisher(session, ks.planner_scene, PlanningSceneSummary)  # late joiners too
         self._traj_pub = TypedPublisher(session, ks.planner_trajectory, JointTrajectory)
         # one subscriber per class key: an empty cloud carries no class, its key does
@@ -126,7 +129,8 @@ class PlannerService:
                 apples = self._apples
             fuse_ms = (time.perf_counter() - t0) * 1e3
             try:
-                scene = build_scene(self.scene_config, clouds, apples)
+                with self._stall.busy(f"building scene of {n_updates} updates"):
+                    scene = build_scene(self.scene_config, clouds, apples)
             except SceneError as exc:
                 log.warning("scene update rejected: %s", exc)
                 continue
@@ -147,7 +151,8 @@ class PlannerService:
                 with self._plan_lock:
                     if self.planner is not planner:
                         break
-                    prep_ms += planner.prepare([aid])
+                    with self._stall.busy(f"preparing the checkers of apple {aid}"):
+                        prep_ms += planner.prepare([aid])
             log.debug("scene seq %d: checkers prepared in %.0f ms", scene.cloud_seq, prep_ms)
 
     def _wait_for_apple(self, req: PlanRequest) -> None:
@@ -215,8 +220,9 @@ class PlannerService:
         with self._plan_lock:
             planner = self.planner
             try:
-                problem = build_problem(req, planner.scene, self.planner_config)
-                res = planner.solve(problem)
+                with self._stall.busy(f"planning {req.request_id} ({req.target_kind} {req.apple_id})"):
+                    problem = build_problem(req, planner.scene, self.planner_config)
+                    res = planner.solve(problem)
             except PlanFailure as exc:
                 log.info("plan %s failed: %s", req.request_id, exc)
                 return PlanReply(req.request_id, False, exc.error, exc.message,
@@ -236,6 +242,7 @@ class PlannerService:
     def close(self) -> None:
         self._stop.set()
         self._worker.join(timeout=2.0)
+        self._stall.close()
         for s in self._subs:
             s.undeclare()
         for obj in (self._queryable, self._token, self._scene_pub, self._traj_pub):

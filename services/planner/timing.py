@@ -106,22 +106,25 @@ def time_linear(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 
 
 
 ENGINES = ("pomona", "toppra")
+MAX_DURATION_S = 600.0  # no timed segment of this arm is longer: a longer parameterisation is a failed one
 
 
 def time_toppra(path: np.ndarray, speed_scale: float, label: str, dt_s: float = 0.02,
                 gridpoints: int = 80, margins: tuple[float, ...] = (0.97, 0.9, 0.8),
-                engine: str = "pomona") -> JointTrajectory | None:
+                engine: str = "pomona", max_duration_s: float = MAX_DURATION_S) -> JointTrajectory | None:
     """TOPP-RA along a cubic spline through ``path`` (chord-length parameter); None if it fails.
 
     TOPP-RA enforces the limits at its grid points only; between them the spline's curvature can
     exceed them slightly, so the limits are tightened by ``margins`` in turn until the sampled
     trajectory passes :func:`check_limits` (declared values, and finite differences at ``dt_s``).
-    ``engine``: ``pomona`` (:mod:`topp`) or ``toppra`` (the package)."""
+    ``engine``: ``pomona`` (:mod:`topp`) or ``toppra`` (the package). A parameterisation longer than
+    ``max_duration_s`` counts as failed before it is sampled (the caller passes the duration it would take
+    instead, so a near-stop of the spline never becomes millions of samples)."""
     if engine not in ENGINES:
         raise ValueError(f"engine: expected one of {ENGINES}, got {engine!r}")
     once = _topp_once if engine == "pomona" else _toppra_once
     for m in margins:
-        traj = once(path, speed_scale, label, dt_s, gridpoints, m)
+        traj = once(path, speed_scale, label, dt_s, gridpoints, m, max_duration_s)
         if traj is not None and not check_limits(traj, speed_scale):
             return traj
     return None
@@ -148,7 +151,7 @@ def _sampled(label: str, path: np.ndarray, duration_s: float, dt_s: float,
 
 
 def _topp_once(path: np.ndarray, speed_scale: float, label: str, dt_s: float, gridpoints: int,
-               margin: float) -> JointTrajectory | None:
+               margin: float, max_duration_s: float) -> JointTrajectory | None:
     """One try of :mod:`topp` at limits tightened by ``margin``, sampled every ``dt_s`` (about)."""
     path, _ = _distinct_waypoints(path)
     if len(path) < 2:
@@ -156,7 +159,7 @@ def _topp_once(path: np.ndarray, speed_scale: float, label: str, dt_s: float, gr
     spline, s = topp.spline_through(path)
     v, a = limits(speed_scale)
     par = topp.parameterise(spline, np.linspace(0, s[-1], gridpoints), v * margin, a * margin)
-    if par is None:
+    if par is None or not par.duration_s <= max_duration_s:  # (NaN too)
         return None
     return _sampled(label, path, par.duration_s, dt_s, par.sample)
 
@@ -171,7 +174,7 @@ def _toppra_constraints(speed_scale: float, margin: float) -> tuple[constraint.C
 
 
 def _toppra_once(path: np.ndarray, speed_scale: float, label: str, dt_s: float, gridpoints: int,
-                 margin: float) -> JointTrajectory | None:
+                 margin: float, max_duration_s: float) -> JointTrajectory | None:
     ta.setup_logging("ERROR")
     path, s = _distinct_waypoints(path)
     if len(path) < 2:
@@ -180,7 +183,7 @@ def _toppra_once(path: np.ndarray, speed_scale: float, label: str, dt_s: float, 
     inst = algo.TOPPRA(list(_toppra_constraints(float(speed_scale), float(margin))), spline,
                        gridpoints=np.linspace(0, s[-1], gridpoints), parametrizer="ParametrizeConstAccel")
     jt = inst.compute_trajectory(0.0, 0.0)
-    if jt is None:
+    if jt is None or not float(jt.duration) <= max_duration_s:
         return None
     return _sampled(label, path, float(jt.duration), dt_s, lambda t: (jt(t), jt(t, 1), jt(t, 2)))
 
