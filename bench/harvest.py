@@ -437,8 +437,9 @@ def run_seeds_shared(seeds: list[int], *, mode: str, out: Path, policy: str, ord
                         if time.monotonic() > deadline:
                             error = f"timeout after {timeout_s:.0f} s"
                             break
-                        if stack.exited():
-                            error = f"services exited during the scene: {stack.exited()}"
+                        gone_now = stack.exited()
+                        if gone_now:
+                            error = f"services exited during the scene: {gone_now}"
                             break
                         time.sleep(0.5)
                 finally:  # also on an interrupt: never leave an orchestrator behind

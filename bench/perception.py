@@ -337,7 +337,7 @@ def _segmenter(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
 
 
 def _config(args: argparse.Namespace) -> PerceptionConfig:
-    grouping = dataclasses.replace(step_set(args.depth_grouping_steps), enabled=not args.no_depth_grouping)
+    grouping = step_set(args.depth_grouping_steps, enabled=not args.no_depth_grouping)
     return PerceptionConfig(plausibility=ap.PlausibilityConfig(enabled=not args.no_plausibility),
                             depth_grouping=grouping)
 

@@ -204,6 +204,8 @@ def test_named_step_sets():
     assert sets["grow_leaves"].grow_onto_leaves and not sets["split_merge"].grow_onto_leaves
     assert sets["grow_leaves_background"].grow_onto_background and sets["grow_leaves_background"].seed_min_probability is None
     assert base.unconfirmed_score_factor < 1 and all(sets[n].unconfirmed_score_factor == 1 for n in STEP_SETS[:-1])
+    off = step_set("grow_leaves", enabled=False)
+    assert not off.enabled and dataclasses.replace(off, enabled=True) == sets["grow_leaves"]
     with pytest.raises(ValueError, match="expected one of"):
         step_set("everything")
 

@@ -129,6 +129,15 @@ class _Part:
     fit: ap.SphereFit | None = None
 
 
+def _pixel_points(ys: np.ndarray, xs: np.ndarray, depth_m: np.ndarray, rx: np.ndarray, ry: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Which of the pixels have valid depth (bool), and their (N, 3) float64 optical-frame points."""
+    z = depth_m[ys, xs]
+    has = np.isfinite(z) & (z > 0)
+    zz = z[has].astype(np.float64)
+    return has, np.stack([rx[ys[has], xs[has]] * zz, ry[ys[has], xs[has]] * zz, zz], axis=1)
+
+
 def _tau_m(points: np.ndarray, fx: float, cfg: DepthGroupingConfig) -> float:
     z = float(np.median(points[:, 2]))
     return max(cfg.off_sphere_min_m, cfg.noise_sigmas * ap.d435_depth_rms_m(z, fx, cfg.fit))
@@ -264,6 +273,15 @@ def _rays(rx: np.ndarray, ry: np.ndarray, box: tuple[slice, slice], yy: np.ndarr
     return np.stack([rx[box][yy, xx], ry[box][yy, xx], np.ones(yy.size, np.float32)], axis=1).astype(np.float64)
 
 
+def _along_and_off_ray(ray: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For (N, 3) rays: their lengths, the distance along each unit ray to its point nearest ``c``, and the
+    distance of that point from ``c``."""
+    norm = np.linalg.norm(ray, axis=1)
+    unit = ray / norm[:, None]
+    t = unit @ c
+    return norm, t, np.linalg.norm(c - t[:, None] * unit, axis=1)
+
+
 def _grow(out: np.ndarray, class_map: np.ndarray, parts: list[_Part], indices: list[int], depth_m: np.ndarray,
           intr: CameraIntrinsics, cfg: DepthGroupingConfig) -> int:
     """The grow step (module docstring) for ``parts[indices]``, largest first, in place on ``out`` (instance ids)
@@ -286,8 +304,7 @@ def _grow(out: np.ndarray, class_map: np.ndarray, parts: list[_Part], indices: l
             continue
         ray = _rays(rx, ry, box, yy, xx)
         pts = ray * z_box[yy, xx][:, None]
-        unit = ray / np.linalg.norm(ray, axis=1, keepdims=True)
-        ray_to_centre = np.linalg.norm(c - (unit @ c)[:, None] * unit, axis=1)
+        _, _, ray_to_centre = _along_and_off_ray(ray, c)
         take = (_off_sphere(pts, fit) < _tau_m(c[None, :], fx, cfg)) & (ray_to_centre <= r)
         if take.any():
             out[box][yy[take], xx[take]] = i
@@ -309,10 +326,7 @@ def _see_through_fraction(fit: ap.SphereFit, depth_m: np.ndarray, intr: CameraIn
     yy, xx = np.nonzero(np.isfinite(z_box) & (z_box > 0))
     rx, ry = ray_grid(intr)
     ray = _rays(rx, ry, box, yy, xx)
-    norm = np.linalg.norm(ray, axis=1)
-    unit = ray / norm[:, None]
-    t = unit @ c
-    d_perp = np.linalg.norm(c - t[:, None] * unit, axis=1)
+    norm, t, d_perp = _along_and_off_ray(ray, c)
     inside = d_perp <= cfg.seed_disc_r * r
     if not inside.any():
         return 1.0
@@ -346,13 +360,8 @@ def _seed(out: np.ndarray, class_map: np.ndarray, apple_probability: np.ndarray,
         x0, y0, w, h = (int(v) for v in stats[k, :4])
         ys, xs = np.nonzero(labels[y0:y0 + h, x0:x0 + w] == k)
         ys, xs = ys + (y0 + oy), xs + (x0 + ox)
-        z = depth_m[ys, xs]
-        has = np.isfinite(z) & (z > 0)
-        if np.count_nonzero(has) < cfg.min_points:
-            continue
-        zz = z[has].astype(np.float64)
-        pts = np.stack([rx[ys[has], xs[has]] * zz, ry[ys[has], xs[has]] * zz, zz], axis=1)
-        fit = _fit(pts, fx, cfg, rng)
+        has, pts = _pixel_points(ys, xs, depth_m, rx, ry)
+        fit = _fit(pts, fx, cfg, rng)  # (None below min_points)
         if fit is None or fit.rms_m > cfg.seed_max_rms_m:
             continue
         if _see_through_fraction(fit, depth_m, intr, cfg) > cfg.seed_max_see_through:
@@ -368,9 +377,10 @@ leaves (as session 15 shipped it); growing onto background pixels too; and every
 scores of unconfirmed instances lowered (the default)."""
 
 
-def step_set(name: str, base: DepthGroupingConfig | None = None) -> DepthGroupingConfig:
-    """``base`` (default ``DepthGroupingConfig()``) with only the steps of the named set (:data:`STEP_SETS`)."""
-    base = base or DepthGroupingConfig()
+def step_set(name: str, base: DepthGroupingConfig | None = None, enabled: bool = True) -> DepthGroupingConfig:
+    """``base`` (default ``DepthGroupingConfig()``) with only the steps of the named set (:data:`STEP_SETS`);
+    ``enabled=False`` turns the whole grouping off (the ``--no-depth-grouping`` of the tools)."""
+    base = replace(base or DepthGroupingConfig(), enabled=enabled)
     if name not in STEP_SETS:
         raise ValueError(f"depth grouping step set: expected one of {STEP_SETS}, got {name!r}")
     if name == "all":
@@ -442,10 +452,7 @@ def regroup_with_depth(instance_map: np.ndarray, scores: dict[int, float], depth
     n_split = 0
     for k, iid in enumerate(uniq.tolist()):
         ys, xs = ys_all[bounds[k]:bounds[k + 1]], xs_all[bounds[k]:bounds[k + 1]]
-        z = depth_m[ys, xs]
-        has = np.isfinite(z) & (z > 0)
-        zz = z[has].astype(np.float64)
-        pts = np.stack([rx[ys[has], xs[has]] * zz, ry[ys[has], xs[has]] * zz, zz], axis=1)
+        has, pts = _pixel_points(ys, xs, depth_m, rx, ry)
         todo = [_Part(ys, xs, pts, has, float(scores.get(int(iid), 1.0)))]
         done: list[_Part] = []
         while todo:

@@ -11,7 +11,8 @@ nearest-neighbour: the model is trained at the 640x480 camera's scale (the thesi
 
 Samples that carry depth (twin datasets made by ``pomona dataset generate``) have their apple instances
 regrouped by depth (``depth_grouping``: split, merged, grown over leaves and background pixels, seeded, and
-rescored; ``--depth-grouping-steps`` picks the steps), as the scene update does, unless ``--no-depth-grouping``. The apple figures of the model alone (its 2D grouping, its class map) are then
+rescored; ``--depth-grouping-steps`` picks the steps), as the scene update does, unless
+``--no-depth-grouping``. The apple figures of the model alone (its 2D grouping, its class map) are then
 kept under ``apple_2d_grouping``, and ``depth_grouping`` says how many images had depth, how many
 instances were split, merged and seeded and how many pixels were grown.
 """
@@ -23,7 +24,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import cv2
@@ -220,7 +221,7 @@ def main(argv: list[str]) -> int:
     seg = Segmenter(a.weights, device=a.device, thresholds=thresholds, backend=a.backend, num_threads=a.threads)
     m = evaluate_dataset(seg, a.data, a.format, a.out, max_width=a.max_width, n_overlays=a.overlays,
                          limit=a.limit, progress=not a.no_progress,
-                         depth_grouping=replace(step_set(a.depth_grouping_steps), enabled=not a.no_depth_grouping))
+                         depth_grouping=step_set(a.depth_grouping_steps, enabled=not a.no_depth_grouping))
     print(format_table(m))
     print(f"wrote {Path(a.out) / 'metrics.json'}")
     return 0

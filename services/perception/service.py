@@ -361,8 +361,7 @@ def main(argv: list[str] | None = None) -> int:
         config = PerceptionConfig(apple_erosion_px=args.erosion_px, voxel_m=args.voxel_m, method=args.method,
                                   queue_order=args.queue_order, cloud_classes=classes, plausibility=plausibility,
                                   hard_shadow_m=args.hard_shadow_m,
-                                  depth_grouping=dataclasses.replace(step_set(args.depth_grouping_steps),
-                                                                 enabled=args.depth_grouping))
+                                  depth_grouping=step_set(args.depth_grouping_steps, enabled=args.depth_grouping))
     except ValueError as exc:
         parser.error(str(exc))
     segment = None
