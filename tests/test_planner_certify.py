@@ -193,3 +193,30 @@ def test_checker_verdicts_are_unchanged_by_the_certificate(scene) -> None:
     assert [on.path_free(e) for e in edges] == [off.path_free(e) for e in edges]
     assert on.batch_free(qs[:40]) == off.batch_free(qs[:40])
     assert any(on.path_free(e) for e in edges) and not all(on.path_free(e) for e in edges)
+
+
+def test_batch_free_stops_at_the_first_collision_with_the_verdict_of_every_configuration(scene) -> None:
+    """batch_free works in doubling chunks and stops at the first collision; its verdict must be that of
+    checking every configuration in coal, wherever in the batch the collision lies (first chunk, a later
+    chunk, the last configuration) or when there is none."""
+    aid = sorted(scene.apples)[5]
+    on = CollisionChecker(scene, aid, CheckerConfig())
+    off = CollisionChecker(scene, aid, CheckerConfig(certify=False))
+    qs = _configs(3000, 13)
+    hit = np.asarray(pin.computeCollisionsInParallel(1, off.pool, np.asfortranarray(qs.T), True, False), dtype=bool)
+    free_q, hit_q = qs[~hit], qs[hit]
+    assert len(free_q) > 200 and len(hit_q) > 10
+    for n in (1, 7, 8, 9, 24, 25, 100, 200):
+        batch = free_q[:n]
+        assert on.batch_free(batch) and off.batch_free(batch)
+        for at in sorted({0, n // 2, n - 1, min(n - 1, 8), min(n - 1, 23)}):
+            bad = batch.copy()
+            bad[at] = hit_q[at % len(hit_q)]
+            assert not on.batch_free(bad), (n, at)
+            assert not off.batch_free(bad), (n, at)
+    # a collision at the start costs the first chunk only, not a check of the whole batch
+    bad = free_q[:200].copy()
+    bad[0] = hit_q[0]
+    n0 = on.n_checks
+    assert not on.batch_free(bad)
+    assert on.n_checks - n0 <= 8

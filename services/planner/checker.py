@@ -4,8 +4,9 @@ All hard voxels sit in one coal ``OcTree``; apples are spheres plus petiole cyli
 box; the robot is the capsules and boxes of ``robot_model``. Obstacle pairs use coal's security margin
 as padding (``pad_m``), which is what makes discrete edge checks safe: an edge is sampled so that no
 robot point moves more than ``2 * pad_m - 2 * validator_margin_m`` between samples (a Lipschitz bound
-over the joints), so every intermediate pose keeps the validator's margin. A whole edge (or a whole
-path) is checked in one call to ``pinocchio.computeCollisionsInParallel`` over a GeometryPool.
+over the joints), so every intermediate pose keeps the validator's margin. The configurations of an
+edge (or a whole path) that the free-space certificate (``certify.py``) cannot prove free go to
+``pinocchio.computeCollisionsInParallel`` over a GeometryPool, in chunks that stop at the first collision.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ LOWER = rd.lower_limits_rad()
 UPPER = rd.upper_limits_rad()
 FIXED_LINKS = ("base_link", "shoulder_link")  # they never move relative to the platform
 MEMO_SIZE = 4096  # path_free verdicts remembered per checker
+FIRST_CHUNK = 8  # configurations in batch_free's first chunk (then 16, 32, ...)
 
 
 @dataclass(frozen=True)
@@ -204,18 +206,34 @@ class CollisionChecker:
         return out
 
     def batch_free(self, qs: np.ndarray) -> bool:
-        """True if every configuration in ``qs`` (n, 6) is free at the fine margin and within limits (one call)."""
+        """True if every configuration in ``qs`` (n, 6) is free at the fine margin and within limits.
+
+        The configurations are taken in order, in chunks that double from ``FIRST_CHUNK``: each chunk is
+        certified, and what the certificate cannot prove free goes to coal (one call, stopping at the first
+        collision). The first collision ends the batch, so a colliding batch whose collision comes early
+        (``path_free`` orders its samples nearest a coarse hit first) costs a few chunks, not a certificate
+        of every sample. The verdict is that of checking every configuration."""
         qs = np.asarray(qs, dtype=np.float64)
-        self.n_checks += qs.shape[0]
         if not (np.all(qs >= LOWER) and np.all(qs <= UPPER)):
+            self.n_checks += qs.shape[0]
             return False
         t0 = time.perf_counter()
-        rest = qs[self._uncertified(qs, self.config.pad_m)]
-        res = pin.computeCollisionsInParallel(1, self.pool, np.asfortranarray(rest.T), True, True) if len(rest) else []
-        self.check_time_s += time.perf_counter() - t0
-        # with stop-at-first-in-batch the configurations after a hit are not checked
-        self.n_checks += (int(np.argmax(res)) + 1 if np.any(res) else len(rest)) - len(rest)
-        return not bool(np.any(res))
+        start, size = 0, FIRST_CHUNK
+        try:
+            while start < len(qs):
+                part = qs[start:start + size]
+                rest = part[self._uncertified(part, self.config.pad_m)]
+                res = pin.computeCollisionsInParallel(1, self.pool, np.asfortranarray(rest.T), True, True) \
+                    if len(rest) else []
+                if np.any(res):
+                    # with stop-at-first-in-batch the configurations after a hit are not checked
+                    self.n_checks += start + len(part) - len(rest) + int(np.argmax(res)) + 1
+                    return False
+                start, size = start + len(part), 2 * size
+            self.n_checks += len(qs)
+            return True
+        finally:
+            self.check_time_s += time.perf_counter() - t0
 
     # ---------------------------------------------------------------- edges and paths
     def param_samples(self, path: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
