@@ -158,3 +158,42 @@ def test_orchestrator_process_exits_cleanly_on_sigterm_while_waiting(tmp_path):
     proc.terminate()
     out, _ = proc.communicate(timeout=30)
     assert "waiting for services" in out and proc.returncode in (0, 1), out
+
+
+def test_orchestrator_process_exits_cleanly_on_sigterm_with_a_query_in_flight(sessions):
+    """SIGTERM while the worker thread waits on a query that nobody answers (the arm holds the gripper
+    request): the process must still exit with its own status, not die in the interpreter's shutdown while
+    that thread is inside zenoh (seen once in test_compose: SIGABRT, "FATAL: exception not rethrown")."""
+    a, _ = sessions
+    for k in range(2):
+        rid = f"t{os.getpid()}inflight{k}"
+        ks = KeySpace(rid)
+        held: list = []
+        got = threading.Event()
+
+        def hold(q, held=held, got=got):  # keep the query, never reply: the querier waits for its timeout
+            held.append(q)
+            got.set()
+
+        stops: list = []
+        ents = [a.declare_queryable(ks.arm_gripper, hold), a.declare_queryable(ks.arm_stop, stops.append)]
+        ents += [a.liveliness().declare_token(ks.health(s)) for s in ("camera", "perception", "planner", "arm")]
+        proc = subprocess.Popen([sys.executable, "-m", "pomona.cli", "orchestrator", "--robot-id", rid],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            assert got.wait(30.0), "the orchestrator sent no gripper request"
+            time.sleep(0.5)
+            proc.terminate()
+            out, _ = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            for e in ents:
+                e.undeclare()
+            n_stops = len(stops)
+            held.clear()
+            stops.clear()
+        assert proc.returncode in (0, 1) and "FATAL" not in out, (proc.returncode, out[-3000:])
+        assert n_stops == 1, f"expected one arm stop request on SIGTERM, got {n_stops}"
+        assert "arm stop failed" in out  # it waited for the stop request's reply (none came) before closing

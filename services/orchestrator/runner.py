@@ -172,6 +172,7 @@ class Runner:
         self._closing = threading.Event()
         self._entities: list = []
         self._threads: list[threading.Thread] = []
+        self._stoppers: list[threading.Thread] = []  # arm stop requests in flight (one thread each)
         self._log: AttemptLog | None = None
         self._last_key: tuple[str, str] = ("", "")
         self._t0 = time.monotonic()
@@ -201,15 +202,30 @@ class Runner:
         self._publish_state(force=True)
 
     def close(self) -> None:
+        """Stop the worker and the heartbeats, let arm stop requests in flight get their reply (up to
+        ``timeouts.stop_s``), and undeclare everything. The session stays open (the caller's)."""
         self._closing.set()
         self._work.put(None)
         for th in self._threads:
             th.join(2.0)
+        for th in list(self._stoppers):
+            th.join(self.cfg.timeouts.stop_s + 0.5)
         for ent in reversed(self._entities):
             ent.undeclare()
         self._entities = []
         if self._log is not None:
             self._log.close()
+
+    def join_threads(self, timeout_s: float) -> list[str]:
+        """Wait up to ``timeout_s`` in all for the runner's threads to end; the names of those still running.
+
+        Call it after closing the session: that ends the queries still waiting for a reply at once, and a
+        thread must not be inside zenoh when the interpreter shuts down (CPython then ends it in the middle
+        of zenoh's native code, which aborts the process: "FATAL: exception not rethrown")."""
+        deadline = time.monotonic() + timeout_s
+        for th in [*self._threads, *self._stoppers]:
+            th.join(max(0.0, deadline - time.monotonic()))
+        return [th.name for th in [*self._threads, *self._stoppers] if th.is_alive()]
 
     # ---------------------------------------------------------------- event sources
     def _on_liveliness(self, service: str, up: bool) -> None:
@@ -296,7 +312,9 @@ class Runner:
         if isinstance(c, fsm.RecordAttempt):
             self._record(c)
         elif isinstance(c, fsm.StopArm):
-            threading.Thread(target=self._stop_arm, args=(c.reason,), daemon=True).start()
+            th = threading.Thread(target=self._stop_arm, args=(c.reason,), name="fsm-stop-arm", daemon=True)
+            self._stoppers = [t for t in self._stoppers if t.is_alive()] + [th]
+            th.start()
         else:
             self._work.put(c)
 

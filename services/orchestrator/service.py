@@ -25,6 +25,8 @@ from pomona.common.transport import open_session
 from . import fsm
 from .runner import REQUIRED_SERVICES, Runner, RunnerConfig, Timeouts
 
+log = logging.getLogger(__name__)
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pomona orchestrator", description=__doc__.splitlines()[0])
@@ -183,4 +185,13 @@ def main(argv: list[str] | None = None) -> int:
         with exit_watchdog("orchestrator", 10.0):
             runner.close()
             session.close()
-    return 0 if m.phase == fsm.Phase.DONE else 1
+            left = runner.join_threads(3.0)
+    rc = 0 if m.phase == fsm.Phase.DONE else 1
+    if left:  # a thread still in zenoh would abort the interpreter's shutdown: leave without one
+        log.warning("threads still running after the session closed: %s; exiting without the interpreter's "
+                    "shutdown", ", ".join(left))
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    return rc
