@@ -192,7 +192,7 @@ def plot(summary: dict, path: str | Path, title: str = "") -> None:
 
 def main(argv: list[str]) -> int:
     from pomona.services.perception.datasets import open_dataset
-    from pomona.services.perception.depth_grouping import STEP_SETS
+    from pomona.services.perception.depth_grouping import add_arguments as add_depth_grouping_arguments
     from pomona.services.perception.infer import DEFAULT_WEIGHTS, Segmenter
 
     ap = argparse.ArgumentParser(prog="pomona bench apple_misses", description=__doc__.split("\n\n")[0])
@@ -202,12 +202,10 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--title", default="", help="title of the PNG (default: the two AP50 figures)")
-    ap.add_argument("--no-depth-grouping", action="store_true", help="score the model's 2D instances alone")
-    ap.add_argument("--depth-grouping-steps", choices=STEP_SETS, default="all",
-                    help="which steps of the depth grouping run (depth_grouping.STEP_SETS; default all)")
+    add_depth_grouping_arguments(ap)
     a = ap.parse_args(argv)
     res = analyse(Segmenter(a.weights, num_threads=a.threads), open_dataset(a.data, a.format),
-                  depth_grouping=not a.no_depth_grouping, steps=a.depth_grouping_steps)
+                  depth_grouping=a.depth_grouping, steps=a.depth_grouping_steps)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "apple_misses.json").write_text(json.dumps(res, indent=1))

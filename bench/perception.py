@@ -60,7 +60,8 @@ from pomona.common.transport import LivenessWatcher, RemoteError, TransportError
 from pomona.services.perception import apples as ap
 from pomona.services.perception import sphere_kernel
 from pomona.services.perception.backends import BACKENDS
-from pomona.services.perception.depth_grouping import STEP_SETS, step_set
+from pomona.services.perception.depth_grouping import add_arguments as add_depth_grouping_arguments
+from pomona.services.perception.depth_grouping import config_from_args as depth_grouping_config
 from pomona.services.perception.masks import Segmentation, as_segmentation
 from pomona.services.perception.oracle import segmentation_from_render
 from pomona.services.perception.pipeline import PerceptionConfig, SceneUpdate, run_scene_update
@@ -312,10 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot-id", help="use a twin already running under this robot id instead of starting one")
     p.add_argument("--no-plausibility", action="store_true",
                    help="queue every fitted apple (no plausibility check; the behaviour before it existed)")
-    p.add_argument("--no-depth-grouping", action="store_true",
-                   help="keep the model's 2D apple instances (no depth grouping at all; the behaviour before it)")
-    p.add_argument("--depth-grouping-steps", choices=STEP_SETS, default="all",
-                   help="which steps of the depth grouping run (depth_grouping.STEP_SETS; default all)")
+    add_depth_grouping_arguments(p)
     return p
 
 
@@ -337,7 +335,7 @@ def _segmenter(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
 
 
 def _config(args: argparse.Namespace) -> PerceptionConfig:
-    grouping = step_set(args.depth_grouping_steps, enabled=not args.no_depth_grouping)
+    grouping = depth_grouping_config(args)
     return PerceptionConfig(plausibility=ap.PlausibilityConfig(enabled=not args.no_plausibility),
                             depth_grouping=grouping)
 

@@ -3,6 +3,7 @@ with the D435 depth noise (tests/perception_synth.py), and in the scene update."
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 
 import numpy as np
@@ -13,6 +14,8 @@ from pomona.services.perception.depth_grouping import (
     STEP_SETS,
     DepthGroupingConfig,
     DepthGroupingError,
+    add_arguments,
+    config_from_args,
     depth_for_grouping,
     regroup_with_depth,
     step_set,
@@ -208,6 +211,17 @@ def test_named_step_sets():
     assert not off.enabled and dataclasses.replace(off, enabled=True) == sets["grow_leaves"]
     with pytest.raises(ValueError, match="expected one of"):
         step_set("everything")
+
+
+def test_the_tools_options_name_the_step_sets():
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert config_from_args(p.parse_args([])) == step_set("all")
+    assert config_from_args(p.parse_args(["--depth-grouping-steps", "grow_leaves"])) == step_set("grow_leaves")
+    off = config_from_args(p.parse_args(["--no-depth-grouping", "--depth-grouping-steps", "split_merge"]))
+    assert off == step_set("split_merge", enabled=False)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--depth-grouping-steps", "everything"])
 
 
 def test_bad_inputs_are_refused_with_what_was_expected():

@@ -50,6 +50,7 @@ neighbouring pixels and has more holes on dark or shiny surfaces; that has not b
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -393,6 +394,23 @@ def step_set(name: str, base: DepthGroupingConfig | None = None, enabled: bool =
     return replace(leaves_only, grow_onto_background=True)
 
 
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The command-line options that pick the grouping (the perception service and the tools share them):
+    ``--depth-grouping`` / ``--no-depth-grouping`` and ``--depth-grouping-steps``; read them back with
+    :func:`config_from_args`."""
+    parser.add_argument("--depth-grouping", action=argparse.BooleanOptionalAction, default=True,
+                        help="regroup the model's apple instances by depth where the frame has depth (default on; "
+                        "off: the model's 2D instances alone)")
+    parser.add_argument("--depth-grouping-steps", choices=STEP_SETS, default="all",
+                        help="which steps of the depth grouping run (default all: split, merge, grow onto leaves "
+                        "and background, seed, lower the scores of unconfirmed instances; STEP_SETS)")
+
+
+def config_from_args(args: argparse.Namespace) -> DepthGroupingConfig:
+    """The :class:`DepthGroupingConfig` that the options of :func:`add_arguments` name."""
+    return step_set(args.depth_grouping_steps, enabled=args.depth_grouping)
+
+
 def depth_for_grouping(depth: np.ndarray, depth_scale_m: float, limits: DepthLimits | None = None) -> np.ndarray:
     """Raw integer depth -> float32 metres, 0 where invalid or outside ``limits`` (what :func:`regroup_with_depth`
     takes)."""
@@ -497,5 +515,5 @@ def regroup_frame(class_map: np.ndarray, instance_map: np.ndarray, scores: dict[
                               seed=seed, class_map=class_map, apple_probability=apple_probability)
 
 
-__all__ = ["STEP_SETS", "DepthGroupingConfig", "DepthGroupingError", "DepthGroupingResult", "check_inputs",
-           "depth_for_grouping", "regroup_frame", "regroup_with_depth", "step_set"]
+__all__ = ["STEP_SETS", "DepthGroupingConfig", "DepthGroupingError", "DepthGroupingResult", "add_arguments",
+           "check_inputs", "config_from_args", "depth_for_grouping", "regroup_frame", "regroup_with_depth", "step_set"]

@@ -34,12 +34,12 @@ from pomona.services.perception.backends import BACKENDS
 from pomona.services.perception.datasets import LabeledSample, open_dataset, resize_sample
 from pomona.services.perception.deproject import DepthLimits
 from pomona.services.perception.depth_grouping import (
-    STEP_SETS,
     DepthGroupingConfig,
     DepthGroupingResult,
     regroup_frame,
-    step_set,
 )
+from pomona.services.perception.depth_grouping import add_arguments as add_depth_grouping_arguments
+from pomona.services.perception.depth_grouping import config_from_args as depth_grouping_config
 from pomona.services.perception.infer import SegmentationResult, Segmenter
 from pomona.services.perception.metrics import AP_CLASSES, SegmentationEvaluator
 
@@ -208,10 +208,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--overlays", type=int, default=12, help="how many overlay PNGs to write")
     p.add_argument("--threshold", action="append", default=[], metavar="CLASS=P",
                    help="per-class threshold override, e.g. metal_wire=0.2 (repeatable)")
-    p.add_argument("--no-depth-grouping", action="store_true",
-                   help="score the model's 2D apple instances even where the data has depth")
-    p.add_argument("--depth-grouping-steps", choices=STEP_SETS, default="all",
-                   help="which steps of the depth grouping run (depth_grouping.STEP_SETS; default all)")
+    add_depth_grouping_arguments(p)
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     thresholds = {}
@@ -221,7 +218,7 @@ def main(argv: list[str]) -> int:
     seg = Segmenter(a.weights, device=a.device, thresholds=thresholds, backend=a.backend, num_threads=a.threads)
     m = evaluate_dataset(seg, a.data, a.format, a.out, max_width=a.max_width, n_overlays=a.overlays,
                          limit=a.limit, progress=not a.no_progress,
-                         depth_grouping=step_set(a.depth_grouping_steps, enabled=not a.no_depth_grouping))
+                         depth_grouping=depth_grouping_config(a))
     print(format_table(m))
     print(f"wrote {Path(a.out) / 'metrics.json'}")
     return 0

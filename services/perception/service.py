@@ -66,7 +66,8 @@ from pomona.common.transport import (
 from pomona.services.perception import apples as ap
 from pomona.services.perception import sphere_kernel
 from pomona.services.perception.backends import BACKENDS
-from pomona.services.perception.depth_grouping import STEP_SETS, step_set
+from pomona.services.perception.depth_grouping import add_arguments as add_depth_grouping_arguments
+from pomona.services.perception.depth_grouping import config_from_args as depth_grouping_config
 from pomona.services.perception.masks import Segmentation, as_segmentation
 from pomona.services.perception.oracle import (
     FRAME_SOURCES,
@@ -331,12 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="detection confidence an apple needs to be queued")
     p.add_argument("--plausible-max-rms-mm", type=float, default=1e3 * pl.max_rms_m,
                    help="largest sphere-fit RMS residual (mm) of a queued apple")
-    p.add_argument("--depth-grouping", action=argparse.BooleanOptionalAction, default=True,
-                   help="regroup the model's apple instances by depth before the masks (depth_grouping.py; "
-                   "never in oracle mode, whose instances are exact)")
-    p.add_argument("--depth-grouping-steps", choices=STEP_SETS, default="all",
-                   help="which steps of the depth grouping run (default all: split, merge, grow onto leaves and "
-                   "background, seed, lower the scores of unconfirmed instances)")
+    add_depth_grouping_arguments(p)  # never in oracle mode, whose instances are exact
     p.add_argument("--oracle-frame", choices=FRAME_SOURCES, default="camera",
                    help="oracle mode: take the frame from the camera service (default) or the twin's render")
     p.add_argument("--capture-timeout", type=float, default=5.0, help="seconds to wait for the camera's frame")
@@ -361,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
         config = PerceptionConfig(apple_erosion_px=args.erosion_px, voxel_m=args.voxel_m, method=args.method,
                                   queue_order=args.queue_order, cloud_classes=classes, plausibility=plausibility,
                                   hard_shadow_m=args.hard_shadow_m,
-                                  depth_grouping=step_set(args.depth_grouping_steps, enabled=args.depth_grouping))
+                                  depth_grouping=depth_grouping_config(args))
     except ValueError as exc:
         parser.error(str(exc))
     segment = None
