@@ -60,6 +60,23 @@ def test_one_mask_over_two_touching_apples_is_split_along_their_spheres(neighbou
     assert g.scores[1] == pytest.approx(0.9 * DepthGroupingConfig().split_score_factor)
 
 
+def test_a_small_apple_mostly_hidden_behind_a_large_one_is_split_off():
+    """401 visible pixels against the large apple's 22,900 (1.7 %): above min_split_fraction (0.01 since session
+    17), which the 0.03 before refused."""
+    big, hidden = (np.array([0.0, 0.0, 0.4]), 0.055), (np.array([0.055, 0.0, 0.55]), 0.03)
+    frame, _, truth = _scene([big, hidden])
+    assert 0.01 < np.count_nonzero(truth == 1) / np.count_nonzero(truth >= 0) < 0.03
+    merged = np.where(truth >= 0, 0, -1).astype(np.int32)
+    g = _regroup(frame, merged, {0: 0.9})
+    assert g.n_split == 1
+    for k in (0, 1):
+        assert _best_iou(g.instance_map == k, truth) > 0.95
+    depth = depth_for_grouping(frame.depth, frame.depth_scale_m)
+    before = regroup_with_depth(merged, {0: 0.9}, depth, frame.intrinsics,
+                                dataclasses.replace(DepthGroupingConfig(), min_split_fraction=0.03))
+    assert before.n_split == 0
+
+
 def test_one_apple_cut_in_two_by_a_leaf_is_merged():
     frame, _, truth = _scene([BIG])
     inst = truth.copy()

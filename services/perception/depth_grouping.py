@@ -72,7 +72,9 @@ class DepthGroupingConfig:
     min_points: int = 60  # valid-depth points a part needs to be fitted (and a split region's pixels)
     off_sphere_min_m: float = 0.006
     noise_sigmas: float = 3.0
-    min_split_fraction: float = 0.03  # of the instance's valid-depth points
+    # of the instance's valid-depth points; 0.03 until session 17: 0.01 also splits a small apple off a large
+    # neighbour's instance (validation AP50 0.7985 -> 0.8068, two more splits; the held-out frames unchanged)
+    min_split_fraction: float = 0.01
     min_centre_gap_r: float = 0.8  # the two spheres' centres, in radii of the smaller
     max_parts: int = 2  # 3 gave the same validation AP50, slower
     split_score_factor: float = 0.8
