@@ -220,3 +220,32 @@ def test_batch_free_stops_at_the_first_collision_with_the_verdict_of_every_confi
     n0 = on.n_checks
     assert not on.batch_free(bad)
     assert on.n_checks - n0 <= 8
+
+
+# An edge of 7.4 cm (motion bound) whose ends are free but whose middle has the gripper body inside the forearm
+# (6 of its 8 dense samples collide), found by a search in this scene (docs/BENCHMARKS.md, Planner, session 17).
+# The sparse level stands for half a coarse step (3.8 cm) either side of a sample, with the obstacles at the
+# coarse margin (4 cm) but self pairs at the fine one (8 mm).
+SELF_GAP_EDGE = np.array([[-0.04653, -0.2902, -1.07151, -0.81309, -2.42741, -2.15358],
+                          [-0.01009, -0.27127, -1.07769, -0.81519, -2.40977, -2.07743]])
+
+
+def _dense_self_hits(chk: CollisionChecker) -> int:
+    qf, _ = chk.param_samples(SELF_GAP_EDGE, chk.config.step_m)
+    return int(np.sum(pin.computeCollisionsInParallel(1, chk.pool, np.asfortranarray(qf.T), True, False)))
+
+
+def test_the_planners_checker_refuses_an_edge_through_a_self_collision_between_sparse_samples(scene) -> None:
+    chk = CollisionChecker(scene, None, CheckerConfig())
+    assert not chk.in_collision(SELF_GAP_EDGE[0]) and not chk.in_collision(SELF_GAP_EDGE[1])
+    assert _dense_self_hits(chk) >= 4
+    assert ("forearm_link_capsule", "gripper_body_box") in chk.colliding_pairs(SELF_GAP_EDGE.mean(axis=0))
+    assert not chk.path_free(SELF_GAP_EDGE)  # the certificate's sparse samples are not free: dense level
+
+
+@pytest.mark.xfail(strict=True, reason="known gap: without the certificate, the sparse level checks self pairs at the "
+                   "fine margin (8 mm) but stands for 3.8 cm of motion, so it calls this edge free")
+def test_coal_alone_refuses_an_edge_through_a_self_collision_between_sparse_samples(scene) -> None:
+    chk = CollisionChecker(scene, None, CheckerConfig(certify=False))
+    assert _dense_self_hits(chk) >= 4
+    assert not chk.path_free(SELF_GAP_EDGE)
