@@ -204,18 +204,15 @@ def release(resources: Iterable[Resource]) -> list[BaseException]:
 def run_service(name: str, build: Build, argv: list[str] | None = None, *,
                 parser: argparse.ArgumentParser | None = None, description: str | None = None,
                 exit_timeout_s: float = 5.0, ready: Callable[[ServiceContext], None] | None = None,
-                join_after_close_s: float = 5.0) -> int:
+                ) -> int:
     """Run service ``name`` until SIGTERM/SIGINT; returns the process exit status.
 
     ``build`` is called as ``build(session, ks)``, ``build(session, ks, args)`` or
     ``build(ctx)`` (by its number of parameters) and returns what to release at the end.
     ``parser`` (from :func:`service_parser`) adds service-specific options. ``ready`` is
     called once the token is declared (tests, launchers). Signals are only installed when
-    called from the main thread; elsewhere stop it with ``ctx.stop()`` from ``ready``. After the
-    session is closed, the threads the service started get up to ``join_after_close_s`` to end
-    (:func:`join_threads_started_since`), a handler that outlived its queryable's join among them.
+    called from the main thread; elsewhere stop it with ``ctx.stop()`` from ``ready``.
     """
-    before = set(threading.enumerate())
     parser = parser or service_parser(name, description)
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     ks = KeySpace(args.robot_id)
@@ -252,31 +249,9 @@ def run_service(name: str, build: Build, argv: list[str] | None = None, *,
             session.close()
         for signum, handler in previous.items():
             signal.signal(signum, handler)
-    left = join_threads_started_since(before, join_after_close_s)
-    if left:
-        log.warning("%s: threads still running %.1f s after the session closed: %s", name, join_after_close_s,
-                    ", ".join(left))
     for exc in errors:
         log.error("%s: releasing a resource failed: %r", name, exc)
     return 1 if errors else 0
-
-
-def join_threads_started_since(before: Iterable[threading.Thread], timeout_s: float) -> list[str]:
-    """Wait up to ``timeout_s`` in all for the Python threads started since ``before`` (a snapshot of
-    ``threading.enumerate()``) to end; the names of those still running.
-
-    For the end of a service, after its session is closed: closing it ends at once the queries that still
-    wait for a reply, and a thread that is inside zenoh's native code when the interpreter shuts down can
-    abort the process ("FATAL: exception not rethrown"). The threads that zenoh ran Python callbacks on
-    (``threading._DummyThread``) cannot be joined and are left out.
-    """
-    known = set(before)
-    mine = [t for t in threading.enumerate() if t not in known and t is not threading.current_thread()
-            and not isinstance(t, threading._DummyThread)]
-    deadline = time.monotonic() + timeout_s
-    for t in mine:
-        t.join(max(0.0, deadline - time.monotonic()))
-    return [t.name for t in mine if t.is_alive()]
 
 
 @contextmanager

@@ -1,6 +1,6 @@
 """A tiny service run as its own process by tests/test_transport.py: exercises run_service.
 
-``python tests/helper_echo_service.py --robot-id R [--slow-s S] [--hang-on-exit] [--exit-timeout-s T]``
+``python tests/helper_echo_service.py --robot-id R [--slow-s S] [--hang-on-exit]``
 
 * ``arm_stop`` (StopRequest -> StopReply echoing the reason), answered on a worker thread
   after ``--slow-s`` seconds;
@@ -23,12 +23,10 @@ def main(argv: list[str]) -> int:
     parser = service_parser("echo", "test helper")
     parser.add_argument("--slow-s", type=float, default=0.0)
     parser.add_argument("--hang-on-exit", action="store_true")
-    parser.add_argument("--exit-timeout-s", type=float, default=2.0)
 
     def build(session, ks, args):
         def handle(req: StopRequest) -> StopReply:
             time.sleep(args.slow_s)
-            print(f"handled:{req.reason}", flush=True)
             return StopReply(stopped=True, message=f"echo:{req.reason}")
 
         state = LatchedPublisher(session, ks.orchestrator_state, FsmState)
@@ -43,8 +41,7 @@ def main(argv: list[str]) -> int:
             out.insert(0, lambda: threading.Event().wait())
         return out
 
-    args = parser.parse_known_args(argv)[0]
-    return run_service("echo", build, argv, parser=parser, exit_timeout_s=args.exit_timeout_s,
+    return run_service("echo", build, argv, parser=parser, exit_timeout_s=2.0,
                        ready=lambda ctx: print("READY", flush=True))
 
 

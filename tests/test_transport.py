@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import json
 import os
@@ -48,7 +47,6 @@ from pomona.common.transport import (
     ServiceError,
     ServicesMissing,
     TransportConfig,
-    TransportError,
     TypedPublisher,
     declare_token,
     fetch_latest,
@@ -570,42 +568,6 @@ def test_service_process_lifecycle(sig: signal.Signals) -> None:
     finally:
         if proc.poll() is None:
             proc.kill()
-        w.undeclare()
-        me.close()
-
-
-@pytest.mark.slow
-def test_service_lets_a_handler_outliving_its_queryables_join_finish_after_the_session_closes() -> None:
-    """SIGTERM while a handler runs 3 s: the queryable's own join gives up after 2 s, and the session closes
-    with the handler still running. run_service then waits for the threads it started, so the handler ends
-    before the interpreter shuts down (it used to be cut off there, possibly inside zenoh)."""
-    port = free_port()
-    ks = KeySpace(robot_id())
-    me = open_session(TransportConfig(listen=(f"tcp/127.0.0.1:{port}",), multicast_scouting=False))
-    w = LivenessWatcher(me, ks)
-    # the exit watchdog (4 s) outlasts the queryable's join (2 s)
-    proc = _start_echo(ks, port, "--slow-s", "3.0", "--exit-timeout-s", "4.0")
-    asking = None
-    try:
-        w.wait_for(["echo"], 20.0)
-
-        def ask() -> None:  # its reply never comes: the session is closed before the handler ends
-            with contextlib.suppress(TransportError):
-                query(me, ks.arm_stop, StopRequest("late"), StopReply, 8.0)
-
-        asking = threading.Thread(target=ask, daemon=True)
-        asking.start()
-        time.sleep(0.5)  # the handler is sleeping
-        proc.terminate()
-        out, err = proc.communicate(timeout=20)
-        assert proc.returncode == 0, err[-2000:]
-        assert "handled:late" in out, (out, err[-2000:])
-        assert "threads still running" not in err
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        if asking is not None:
-            asking.join(10.0)
         w.undeclare()
         me.close()
 

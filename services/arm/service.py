@@ -38,7 +38,7 @@ from pomona.common.messages import (
     StopReply,
     StopRequest,
 )
-from pomona.common.service import exit_watchdog, join_threads_started_since
+from pomona.common.service import exit_watchdog
 from pomona.common.transport import TypedPublisher, declare_token, open_session, serve, subscribe
 
 from .drivers.base import ArmDriver, DriverError, GripperReading
@@ -217,7 +217,6 @@ def make_driver(args: argparse.Namespace, session: zenoh.Session, ks: KeySpace) 
 
 
 def main(argv: list[str] | None = None) -> int:
-    before = set(threading.enumerate())
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s arm %(levelname)s %(message)s")
     ks = KeySpace(args.robot_id)
@@ -250,7 +249,4 @@ def main(argv: list[str] | None = None) -> int:
             if driver is not None:
                 driver.close()
             session.close()
-    left = join_threads_started_since(before, 5.0)
-    if left:
-        log.warning("threads still running 5 s after the session closed: %s", ", ".join(left))
     return 0

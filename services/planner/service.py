@@ -41,7 +41,7 @@ from pomona.common.messages import (
     PlanReply,
     PlanRequest,
 )
-from pomona.common.service import StallWatch, exit_watchdog, join_threads_started_since
+from pomona.common.service import StallWatch, exit_watchdog
 from pomona.common.transport import (
     LatchedPublisher,
     TransportConfig,
@@ -281,7 +281,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    before = set(threading.enumerate())
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s planner %(levelname)s %(message)s")
@@ -317,9 +316,6 @@ def main(argv: list[str] | None = None) -> int:
         with exit_watchdog("planner", 8.0):  # the worker gets 2 s to finish a plan
             service.close()
             session.close()
-    left = join_threads_started_since(before, 5.0)  # a plan that outlived the worker's join ends here
-    if left:
-        log.warning("threads still running 5 s after the session closed: %s", ", ".join(left))
     return 0
 
 
