@@ -10,6 +10,7 @@ client mode, multicast off, the retry settings) is taken from the file as it is.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.metadata
 import json
 import os
@@ -156,6 +157,7 @@ def local_command(name: str, svc: dict, port: int, tmp: Path) -> tuple[list[str]
                         encoding="utf-8")
     env["POMONA_ZENOH_CONFIG"] = str(conf_out)
     env["PYTHONUNBUFFERED"] = "1"
+    env["PYTHONFAULTHANDLER"] = "1"  # a SIGABRT writes every thread's stack to the log (a hung service)
     cmd = [_localise(str(a), port, volumes) for a in svc["command"]]
     assert cmd[0] == "pomona"
     return [sys.executable, "-m", "pomona.cli", *cmd[1:]], env
@@ -180,8 +182,8 @@ def test_compose_commands_come_up_and_stop_cleanly(tmp_path: Path) -> None:
         procs[name] = subprocess.Popen(cmd, env=env, stdout=logs[name].open("w"), stderr=subprocess.STDOUT,
                                        cwd=tmp_path, start_new_session=True)
 
-    def tail(name: str) -> str:
-        return f"--- {name} ---\n" + logs[name].read_text(errors="replace")[-3000:]
+    def tail(name: str, n_chars: int = 3000) -> str:
+        return f"--- {name} ---\n" + logs[name].read_text(errors="replace")[-n_chars:]
 
     to_run = {n: s for n, s in services.items() if n != "router" and not _gpu_only(s)}
     perception = to_run["perception"]["command"]
@@ -219,8 +221,12 @@ def test_compose_commands_come_up_and_stop_cleanly(tmp_path: Path) -> None:
             except subprocess.TimeoutExpired:
                 codes[name] = None
         slow = [n for n, c in codes.items() if c is None]
+        for name in slow:  # leave the hung service's stacks in its log (faulthandler), then report
+            procs[name].send_signal(signal.SIGABRT)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                procs[name].wait(timeout=5.0)
         assert not slow, "did not exit within 15 s of SIGTERM: " + ", ".join(slow) + "\n" + \
-            "\n".join(tail(n) for n in slow)
+            "\n".join(tail(n, 12000) for n in slow)
         # 70/130 are run_service's watchdog exits, negative codes a signal death; the
         # orchestrator returns 1 when stopped before it finished (not DONE).
         bad = {n: c for n, c in codes.items() if c != 0 and not (n == "orchestrator" and c == 1)}
