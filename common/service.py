@@ -18,7 +18,7 @@ to serve"), and waits. On SIGTERM or SIGINT (or :meth:`ServiceContext.stop`) it
 undeclares the token first (others see the service go at once), then everything ``build``
 returned, in reverse order, and closes the session, so the process exits promptly. A
 second signal, or a shutdown that takes longer than ``exit_timeout_s``, ends the process
-at once with status 130 or 70.
+at once with status 130 or 70 (or 1, from the GIL-free backstop of :func:`exit_watchdog`).
 
 ``build`` may return anything with ``undeclare()`` or ``close()``, or a plain callable
 (called at shutdown). :class:`Periodic` runs a function at a fixed rate on its own thread
@@ -254,24 +254,52 @@ def run_service(name: str, build: Build, argv: list[str] | None = None, *,
     return 1 if errors else 0
 
 
+# The C-level backstop behind exit_watchdog's timer: faulthandler's own thread, which needs no GIL.
+EXIT_BACKSTOP_S = 2.0
+_backstop_lock = threading.Lock()
+_backstop_armed = False
+
+
 @contextmanager
 def exit_watchdog(name: str, timeout_s: float = 5.0) -> Iterator[None]:
     """Bound a process's shutdown: wrap the closing of its resources and session in this.
 
     If the block has not finished after ``timeout_s``, every thread's stack is written to stderr
     (so a hang can be diagnosed from the log) and the process exits at once with status 70.
+    That timer runs Python, so it cannot fire while a native call holds the GIL (a binding that
+    blocks without releasing it); for that case faulthandler's watchdog thread, which needs no
+    GIL, dumps the stacks ``EXIT_BACKSTOP_S`` later and exits with status 1. faulthandler has one
+    such watchdog per process, so a nested or concurrent ``exit_watchdog`` has the timer only.
     For the services whose ``main`` does not use :func:`run_service`.
     """
+    global _backstop_armed
     if not timeout_s > 0:
         raise ValueError(f"exit_watchdog: timeout_s must be > 0 s, got {timeout_s!r}")
     timer = threading.Timer(timeout_s, _force_exit, args=(name, timeout_s))
     timer.daemon = True
+    with _backstop_lock:
+        backstop = not _backstop_armed
+        if backstop:
+            faulthandler.dump_traceback_later(timeout_s + EXIT_BACKSTOP_S, exit=True, file=_stderr_fd())
+            _backstop_armed = True
     timer.start()
     try:
         yield
     finally:
         timer.cancel()
         timer.join()  # its thread is gone before the interpreter shuts down
+        if backstop:
+            with _backstop_lock:
+                faulthandler.cancel_dump_traceback_later()
+                _backstop_armed = False
+
+
+def _stderr_fd() -> int:
+    """The file descriptor behind sys.stderr, or 2 where it has none (a test's in-memory capture)."""
+    try:
+        return sys.stderr.fileno()
+    except (AttributeError, ValueError, OSError):
+        return 2
 
 
 class StallWatch:
@@ -351,6 +379,6 @@ def _force_exit(name: str, timeout_s: float) -> None:
     sys.stderr.write(f"pomona {name}: shutdown took more than {timeout_s:.3g} s, exiting now; "
                      "the threads' stacks follow\n")
     sys.stderr.flush()
-    faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+    faulthandler.dump_traceback(file=_stderr_fd(), all_threads=True)
     sys.stderr.flush()
     os._exit(70)

@@ -540,9 +540,24 @@ def test_liveness_watcher(pair) -> None:
 # --------------------------------------------------------------------------- service lifecycle
 
 def _start_echo(ks: KeySpace, port: int, *extra: str) -> subprocess.Popen:
-    env = {**os.environ, "POMONA_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}", "POMONA_ZENOH_MULTICAST": "0"}
+    env = {**os.environ, "POMONA_ZENOH_CONNECT": f"tcp/127.0.0.1:{port}", "POMONA_ZENOH_MULTICAST": "0",
+           "PYTHONFAULTHANDLER": "1"}  # a SIGABRT (see _communicate_or_abort) writes every thread's stack
     return subprocess.Popen([sys.executable, str(HERE / "helper_echo_service.py"), "--robot-id", ks.robot_id,
                              *extra], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _communicate_or_abort(proc: subprocess.Popen, timeout_s: float) -> tuple[str, str]:
+    """``proc.communicate``; if it has not exited in time, SIGABRT it and fail with the stacks faulthandler wrote."""
+    try:
+        return proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGABRT)
+        try:
+            _, err = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, err = proc.communicate()
+        pytest.fail(f"the service did not exit within {timeout_s} s of the signal; its stderr:\n{err[-12000:]}")
 
 
 @pytest.mark.slow
@@ -561,7 +576,7 @@ def test_service_process_lifecycle(sig: signal.Signals) -> None:
         assert state.wait(3.0, newer_than=state.count).attempts > n0  # the Periodic publishes
         proc.send_signal(sig)
         w.wait_gone("echo", 5.0)  # the token goes first
-        out, err = proc.communicate(timeout=10)
+        out, err = _communicate_or_abort(proc, 10)
         assert proc.returncode == 0, err
         assert "READY" in out
         state.undeclare()
@@ -582,8 +597,10 @@ def test_service_exit_watchdog_when_release_hangs() -> None:
     try:
         w.wait_for(["echo"], 20.0)
         proc.terminate()
-        _, err = proc.communicate(timeout=15)
-        assert proc.returncode == 70 and "shutdown took more than" in err
+        _, err = _communicate_or_abort(proc, 15)
+        # 70: the watchdog's timer; 1: its GIL-free backstop, if a native call held the GIL (a binding bug)
+        assert (proc.returncode == 70 and "shutdown took more than" in err) or \
+            (proc.returncode == 1 and "Timeout (" in err), (proc.returncode, err[-4000:])
         assert "most recent call first" in err, err[-2000:]  # the threads' stacks, for the log
     finally:
         if proc.poll() is None:
@@ -613,6 +630,28 @@ def test_exit_watchdog_ends_a_hung_shutdown_with_the_stacks() -> None:
     assert quick.returncode == 0 and quick.stdout.strip() == "closed", quick.stderr
     with pytest.raises(ValueError, match="timeout_s must be > 0"), exit_watchdog("x", 0.0):
         pass
+
+
+_HOLD_GIL_IN_WATCHDOG = """
+import ctypes, sys
+from pomona.common.service import exit_watchdog
+with exit_watchdog("outer", 0.5):
+    with exit_watchdog("inner", 0.2):  # a nested one has the timer only, and leaves the outer's backstop armed
+        pass
+    ctypes.PyDLL(None).sleep(60)  # a native call that blocks holding the GIL: the timer cannot run
+print("closed")
+"""
+
+
+def test_exit_watchdog_backstop_ends_a_shutdown_hung_with_the_gil_held() -> None:
+    t0 = time.monotonic()
+    hung = subprocess.run([sys.executable, "-c", _HOLD_GIL_IN_WATCHDOG], capture_output=True, text=True, timeout=60)
+    took_s = time.monotonic() - t0
+    assert hung.returncode == 1, hung.stderr  # faulthandler's exit status
+    assert "Timeout (0:00:02" in hung.stderr and "most recent call first" in hung.stderr, hung.stderr
+    assert 'File "<string>", line 7' in hung.stderr  # where the main thread was stuck
+    assert "shutdown took more than" not in hung.stderr and "closed" not in hung.stdout
+    assert took_s < 30.0  # 0.5 s + EXIT_BACKSTOP_S, far from the 60 s sleep
 
 
 def test_run_service_in_process_and_bad_build(monkeypatch: pytest.MonkeyPatch) -> None:
