@@ -183,6 +183,25 @@ def test_certified_configurations_are_free_for_coal(scene, case: str) -> None:
         assert cert.sum() > 0.6 * (~hit).sum()  # and most of the free space is certified
 
 
+@pytest.mark.parametrize("attached_radius_m", [0.0, 0.04])
+def test_self_certified_configurations_have_no_self_collision_in_coal(scene, attached_radius_m: float) -> None:
+    """The certificate's self part (``Certifier.self_free``, the dense self check of ``path_free``) never passes a
+    configuration whose self pairs collide in coal, and passes most of those that do not."""
+    cfg = CheckerConfig(attached_radius_m=attached_radius_m)
+    on = CollisionChecker(scene, None, cfg)
+    assert on.certifier is not None
+    qs = _configs(4000, 13)
+    cert = on.certifier.self_free(qs, cfg.self_pad_m)
+    hit = np.asarray(pin.computeCollisionsInParallel(1, on.self_pool, np.asfortranarray(qs.T), True, False), bool)
+    assert 0.1 * len(qs) < hit.sum() < 0.9 * len(qs)  # random configurations: many self-collide
+    assert not np.any(cert & hit), f"{int(np.sum(cert & hit))} self-certified configurations self-collide in coal"
+    assert cert.sum() > 0.6 * (~hit).sum()
+    # the self pool has the self pairs alone: where the full check finds a configuration free, so does it
+    full = np.asarray(pin.computeCollisionsInParallel(1, on.pool, np.asfortranarray(qs.T), True, False), bool)
+    assert not np.any(hit & ~full)
+    assert on.self_batch_free(qs[~hit][:50]) and not on.self_batch_free(qs[hit][:5])
+
+
 def test_checker_verdicts_are_unchanged_by_the_certificate(scene) -> None:
     aid = sorted(scene.apples)[5]
     on = CollisionChecker(scene, aid, CheckerConfig())
@@ -225,7 +244,8 @@ def test_batch_free_stops_at_the_first_collision_with_the_verdict_of_every_confi
 # An edge of 7.4 cm (motion bound) whose ends are free but whose middle has the gripper body inside the forearm
 # (6 of its 8 dense samples collide), found by a search in this scene (docs/BENCHMARKS.md, Planner, session 17).
 # The sparse level stands for half a coarse step (3.8 cm) either side of a sample, with the obstacles at the
-# coarse margin (4 cm) but self pairs at the fine one (8 mm).
+# coarse margin (4 cm) but self pairs at the fine one (8 mm); since session 18 path_free checks the dense
+# samples that it stands for for self-collision alone, which closed the gap that coal alone had here.
 SELF_GAP_EDGE = np.array([[-0.04653, -0.2902, -1.07151, -0.81309, -2.42741, -2.15358],
                           [-0.01009, -0.27127, -1.07769, -0.81519, -2.40977, -2.07743]])
 
@@ -243,8 +263,6 @@ def test_the_planners_checker_refuses_an_edge_through_a_self_collision_between_s
     assert not chk.path_free(SELF_GAP_EDGE)  # the certificate's sparse samples are not free: dense level
 
 
-@pytest.mark.xfail(strict=True, reason="known gap: without the certificate, the sparse level checks self pairs at the "
-                   "fine margin (8 mm) but stands for 3.8 cm of motion, so it calls this edge free")
 def test_coal_alone_refuses_an_edge_through_a_self_collision_between_sparse_samples(scene) -> None:
     chk = CollisionChecker(scene, None, CheckerConfig(certify=False))
     assert _dense_self_hits(chk) >= 4

@@ -208,6 +208,14 @@ class Certifier:
                         a.petiole_p1, a.petiole_radius, env_margin_m, self_margin_m)
 
 
+    def self_free(self, qs: np.ndarray, self_margin_m: float) -> np.ndarray:
+        """(n,) bool: True where configuration ``qs[i]`` certainly keeps more than ``self_margin_m`` between the
+        shapes of every self pair (the obstacles are not looked at)."""
+        qs = np.ascontiguousarray(np.atleast_2d(qs), dtype=np.float64)
+        return _certify_self(qs, self.M_joint, self.centre, self.radius, self.shape_range, self.shape_joint,
+                             self.shape_centre, self.shape_radius, self.shape_pairs, self_margin_m)
+
+
 def _cell_boxes(scene: PlanningScene) -> np.ndarray:
     """The cell's boxes in base_link, (m, 15): centre, half extents, rotation (row-major; its columns are
     the box's axes)."""
@@ -341,28 +349,56 @@ def _certify(qs, M_joint, centre, radius, shape_range, shape_joint, shape_centre
             if not ok:
                 break
         if ok:
-            for m in range(shape_pairs.shape[0]):  # self pairs: the two shapes' spheres, else their covers
-                ha, hb = shape_pairs[m, 0], shape_pairs[m, 1]
-                dx = shape_world[ha, 0] - shape_world[hb, 0]
-                dy = shape_world[ha, 1] - shape_world[hb, 1]
-                dz = shape_world[ha, 2] - shape_world[hb, 2]
-                if math.sqrt(dx * dx + dy * dy + dz * dz) - shape_radius[ha] - shape_radius[hb] > self_margin:
-                    continue
-                for a in range(shape_range[ha, 0], shape_range[ha, 1]):
-                    if not posed[a]:
-                        pose_point(T_joint, shape_joint[ha], centre[a], world[a])
-                        posed[a] = True
-                    for b in range(shape_range[hb, 0], shape_range[hb, 1]):
-                        if not posed[b]:
-                            pose_point(T_joint, shape_joint[hb], centre[b], world[b])
-                            posed[b] = True
-                        dx, dy, dz = world[a, 0] - world[b, 0], world[a, 1] - world[b, 1], world[a, 2] - world[b, 2]
-                        if math.sqrt(dx * dx + dy * dy + dz * dz) - radius[a] - radius[b] <= self_margin:
-                            ok = False
-                            break
-                    if not ok:
-                        break
-                if not ok:
-                    break
+            ok = _self_clear(T_joint, centre, radius, shape_range, shape_joint, shape_world, shape_radius, shape_pairs,
+                             self_margin, world, posed)
         out[s] = ok
     return out
+
+
+@numba.njit(cache=True)
+def _self_clear(T_joint, centre, radius, shape_range, shape_joint, shape_world, shape_radius, shape_pairs, self_margin,
+                world, posed):
+    """Does every self pair keep more than ``self_margin`` apart at the posed joints ``T_joint``? The two shapes'
+    spheres first, else their covers. ``shape_world``: every shape's sphere centre, posed; ``world`` / ``posed``:
+    the cover spheres' centres, posed where ``posed`` says so (this poses the others it needs)."""
+    for m in range(shape_pairs.shape[0]):
+        ha, hb = shape_pairs[m, 0], shape_pairs[m, 1]
+        dx = shape_world[ha, 0] - shape_world[hb, 0]
+        dy = shape_world[ha, 1] - shape_world[hb, 1]
+        dz = shape_world[ha, 2] - shape_world[hb, 2]
+        if math.sqrt(dx * dx + dy * dy + dz * dz) - shape_radius[ha] - shape_radius[hb] > self_margin:
+            continue
+        for a in range(shape_range[ha, 0], shape_range[ha, 1]):
+            if not posed[a]:
+                pose_point(T_joint, shape_joint[ha], centre[a], world[a])
+                posed[a] = True
+            for b in range(shape_range[hb, 0], shape_range[hb, 1]):
+                if not posed[b]:
+                    pose_point(T_joint, shape_joint[hb], centre[b], world[b])
+                    posed[b] = True
+                dx, dy, dz = world[a, 0] - world[b, 0], world[a, 1] - world[b, 1], world[a, 2] - world[b, 2]
+                if math.sqrt(dx * dx + dy * dy + dz * dz) - radius[a] - radius[b] <= self_margin:
+                    return False
+    return True
+
+
+@numba.njit(cache=True)
+def _certify_self(qs, M_joint, centre, radius, shape_range, shape_joint, shape_centre, shape_radius, shape_pairs,
+                  self_margin):
+    """(n,) bool: the self pairs alone certified at ``self_margin`` (no obstacles)."""
+    n, nq = qs.shape
+    ns, nshape = radius.shape[0], shape_radius.shape[0]
+    out = np.zeros(n, dtype=np.bool_)
+    T_joint = np.empty((nq + 1, 4, 4))
+    world = np.empty((ns, 3))
+    posed = np.zeros(ns, dtype=np.bool_)
+    shape_world = np.empty((nshape, 3))
+    for s in range(n):
+        joint_frames(qs[s], M_joint, nq, T_joint)
+        posed[:] = False
+        for h in range(nshape):
+            pose_point(T_joint, shape_joint[h], shape_centre[h], shape_world[h])
+        out[s] = _self_clear(T_joint, centre, radius, shape_range, shape_joint, shape_world, shape_radius, shape_pairs,
+                             self_margin, world, posed)
+    return out
+

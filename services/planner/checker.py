@@ -7,6 +7,8 @@ robot point moves more than ``2 * pad_m - 2 * validator_margin_m`` between sampl
 over the joints), so every intermediate pose keeps the validator's margin. The configurations of an
 edge (or a whole path) that the free-space certificate (``certify.py``) cannot prove free go to
 ``pinocchio.computeCollisionsInParallel`` over a GeometryPool, in chunks that stop at the first collision.
+The sparse level of a path check pads the obstacles only; the self pairs of the spans it stands for are
+checked at every dense sample (``self_batch_free``: the certificate's self part, then coal's self pairs).
 """
 
 from __future__ import annotations
@@ -125,6 +127,10 @@ class CollisionChecker:
         for a, b in env_pairs + self_pairs:
             gm.addCollisionPair(pin.CollisionPair(a, b))
         self.geom_model = gm
+        self.self_geom_model = gm.copy()  # the self pairs alone: the dense self check of sparse-certified spans
+        self.self_geom_model.removeAllCollisionPairs()
+        for a, b in self_pairs:
+            self.self_geom_model.addCollisionPair(pin.CollisionPair(a, b))
         kind_of = {"hard_voxels": 1, "apples": 2, "static_cell": 4}
         self.certifier = (Certifier(scene, self.model, gm, env_pairs, self_pairs,
                                     {eid: kind_of[gm.geometryObjects[eid].name] for eid, _ in env_ids},
@@ -149,6 +155,9 @@ class CollisionChecker:
         for i in range(n_all):
             self.pool.getGeometryData(0).collisionRequests[i].security_margin = fine[i]
             self.coarse_pool.getGeometryData(0).collisionRequests[i].security_margin = coarse[i]
+        self.self_pool = pin.GeometryPool(self.model, self.self_geom_model, 1)
+        for i in range(len(self.self_geom_model.collisionPairs)):
+            self.self_pool.getGeometryData(0).collisionRequests[i].security_margin = self.config.self_pad_m
 
     def with_config(self, config: CheckerConfig) -> CollisionChecker:
         """The same obstacles and robot (shared, not rebuilt: about 0.3 ms instead of 15-20 ms) with other
@@ -235,6 +244,21 @@ class CollisionChecker:
         finally:
             self.check_time_s += time.perf_counter() - t0
 
+    def self_batch_free(self, qs: np.ndarray) -> bool:
+        """True if no self pair of any configuration in ``qs`` (n, 6) collides at the fine self margin (the
+        obstacles are not looked at): the certificate's self part, then coal on what it cannot prove."""
+        if len(qs) == 0:
+            return True
+        t0 = time.perf_counter()
+        try:
+            qs = np.ascontiguousarray(qs, dtype=np.float64)
+            rest = qs if self.certifier is None else qs[~self.certifier.self_free(qs, self.config.self_pad_m)]
+            self.n_checks += len(rest)
+            return not (len(rest) and np.any(pin.computeCollisionsInParallel(
+                1, self.self_pool, np.asfortranarray(rest.T), True, True)))
+        finally:
+            self.check_time_s += time.perf_counter() - t0
+
     # ---------------------------------------------------------------- edges and paths
     def param_samples(self, path: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
         """Samples on a polyline, evenly spaced in its path parameter u (m): the cumulative
@@ -256,7 +280,10 @@ class CollisionChecker:
         Two levels: sparse samples at the coarse margin (each free one certifies the path within half a
         coarse step of it), then dense samples at the fine margin only where the coarse level did not
         certify (within half a fine step of an uncertified point). With a certifier, the sparse level is
-        the certificate alone; without one, coal at the coarse margin.
+        the certificate alone; without one, coal at the coarse margin. The coarse margin is for the
+        obstacles only: the self pairs keep the fine one there (at a coarse one some pairs are never
+        certified), so the dense samples that the sparse level stands for are checked for self-collision
+        alone (:meth:`self_batch_free`, mostly the certificate's self part).
 
         The verdicts of the last ``MEMO_SIZE`` paths are remembered (keyed by the exact path): path
         shortening asks about the same edges again and again.
@@ -291,20 +318,21 @@ class CollisionChecker:
             hit_c[rest] = np.asarray(pin.computeCollisionsInParallel(1, self.coarse_pool, np.asfortranarray(qc[rest].T),
                                                                      True, False), dtype=bool)
         self.check_time_s += time.perf_counter() - t0
-        if not hit_c.any():
-            return True
         qf, uf = self.param_samples(path, cfg.step_m)
+        if not hit_c.any():
+            return self.self_batch_free(qf)
         free_u = uc[~hit_c]
         if len(free_u):
             need = _distance_to_nearest(free_u, uf) > (cfg.coarse_step_m - cfg.step_m) / 2.0
         else:
             need = np.ones(len(uf), dtype=bool)
-        if not need.any():
-            return True
-        # nearest a coarse hit first: the batch stops at the first collision, and a colliding edge
-        # collides there (the verdict does not depend on the order)
-        gap = _distance_to_nearest(uc[hit_c], uf[need])
-        return self.batch_free(qf[need][np.argsort(gap, kind="stable")])
+        if need.any():
+            # nearest a coarse hit first: the batch stops at the first collision, and a colliding edge
+            # collides there (the verdict does not depend on the order)
+            gap = _distance_to_nearest(uc[hit_c], uf[need])
+            if not self.batch_free(qf[need][np.argsort(gap, kind="stable")]):
+                return False
+        return self.self_batch_free(qf[~need])
 
     def edge_free(self, qa: np.ndarray, qb: np.ndarray) -> bool:
         """Is the straight joint-space edge qa -> qb free (both ends included)?"""
