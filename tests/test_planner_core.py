@@ -139,6 +139,62 @@ def test_validator_point_hits_equal_a_brute_force_test(world):
     assert len(fast) >= 3  # several shapes hit points
 
 
+def test_validator_self_hits_equal_a_brute_force_test(world):
+    """The validator's self-collision test (bounding-sphere and axis prefilters, then fcl) finds the first
+    colliding sample of every pair, as fcl on every pair at every sample does; with a held apple too."""
+    import fcl
+
+    _, ps = world
+    rng = np.random.default_rng(23)
+    qs = rng.uniform(rd.lower_limits_rad(), rd.upper_limits_rad(), (150, 6))
+    for held_m in (0.0, 0.04):
+        val = TrajectoryValidator(ps, None, attached_radius_m=held_m)
+        links = {sh.link for sh in val.shapes}
+        fast = [h for h in val.hits(qs) if h[1].split("~")[1] in links]  # robot~robot: the self hits
+        poses = batched_link_poses(qs)
+        brute = []
+        for i, j in val.self_pairs:
+            a, b = val.shapes[i], val.shapes[j]
+            Ta, Tb = poses[a.link] @ a.T_local, poses[b.link] @ b.T_local
+            for s in range(len(qs)):
+                oa = fcl.CollisionObject(a.fcl_geom, fcl.Transform(Ta[s, :3, :3], Ta[s, :3, 3]))
+                ob = fcl.CollisionObject(b.fcl_geom, fcl.Transform(Tb[s, :3, :3], Tb[s, :3, 3]))
+                if fcl.collide(oa, ob, fcl.CollisionRequest(), fcl.CollisionResult()):
+                    brute.append((s, f"{a.link}~{b.link}"))
+                    break
+        assert sorted(fast) == sorted(brute)
+        assert len(brute) >= 5  # random configurations: many pairs touch
+    assert len(TrajectoryValidator(ps, None).self_pairs) == 25  # adjacent links and the gripper's own parts left out
+    assert ("forearm_link", "tool_frame") in {(val.shapes[i].link, val.shapes[j].link) for i, j in val.self_pairs}
+
+
+def test_validator_refuses_a_trajectory_through_a_self_collision(world):
+    """A move whose waypoints are free but that passes through the arm touching itself (the gripper against
+    the forearm or the upper arm, nothing else) is refused, with the pair named."""
+    _, ps = world
+    val = TrajectoryValidator(ps, None)
+    lo, hi = rd.lower_limits_rad(), rd.upper_limits_rad()
+    rng = np.random.default_rng(29)
+    for _ in range(2000):
+        q = rng.uniform(lo, hi)
+        hit = val.config_hits(q)
+        if not hit.startswith(("forearm_link~", "arm_link~")) or len(val.hits(q[None])) != 1:
+            continue
+        # free ends on either side, the touching pose halfway: one joint turned either way
+        for j, step in itertools.product(range(1, 6), (0.3, 0.6, 0.9)):
+            ends = [q - step * np.eye(6)[j], q + step * np.eye(6)[j]]
+            if all(np.all(e >= lo) and np.all(e <= hi) and val.config_hits(e) == "" for e in ends):
+                break
+        else:
+            continue
+        break
+    else:
+        pytest.fail("no free-ended move through a self-collision found")
+    r = val.validate(timing.time_linear(np.stack([ends[0], ends[1]]), 0.8, "edge"))
+    assert not r.ok and r.hit.split("~")[0] in ("forearm_link", "arm_link"), r
+    assert r.hit.split("~")[1] in ("gripper_base_link", "camera_link"), r
+
+
 def test_validator_point_hits_on_trajectory_samples_equal_a_brute_force_test(world):
     """With ``consecutive`` samples (the blocked KD-tree prefilter), the first colliding sample of every
     shape is the one found asking sample by sample, on 40 short moves (5 of them hit the canopy), and the

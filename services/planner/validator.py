@@ -5,7 +5,9 @@ forward kinematics in numpy straight from ``common/robot_description``'s numbers
 shapes, the raw hard points instead of the checker's voxels (a point inside a robot shape is a hit),
 exact fcl apple spheres, petiole cylinders and cell boxes. It samples the timed trajectory itself,
 refined so that no robot point moves more than ``resolution_m`` (4 mm) between samples (a Lipschitz
-bound with its own constants). Self-collision is left to the checker.
+bound with its own constants). Self-collision too: every pair of shapes on different bodies except the
+adjacent ones of ``robot_description.DISABLED_COLLISION_PAIRS`` (the camera and fingers count as the gripper
+body), and a held apple against the links up to the forearm; the robot shapes are unpadded there as well.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import itertools
 from dataclasses import dataclass
 
 import fcl
+import numba
 import numpy as np
 from pomona.common import robot_description as rd
 from pomona.common.messages import JointTrajectory
@@ -132,6 +135,59 @@ def _validator_shapes(attached_radius_m: float) -> list[_Shape]:
     return out
 
 
+_GRIPPER_BODY = ("gripper_base_link", "camera_link")  # rigidly one body for self-collision
+_HELD_APPLE_MEETS = ("base_link", "shoulder_link", "arm_link", "forearm_link")  # the rest hold it or are beside it
+
+
+def _self_pairs(shapes: list[_Shape]) -> list[tuple[int, int]]:
+    """Index pairs of ``shapes`` to test for self-collision (see the module docstring)."""
+    disabled = {frozenset(p) for p in rd.DISABLED_COLLISION_PAIRS}
+
+    def body(link: str) -> str:
+        return "gripper_base_link" if link in _GRIPPER_BODY else link
+
+    out = []
+    for i, j in itertools.combinations(range(len(shapes)), 2):
+        a, b = shapes[i], shapes[j]
+        if "sphere" in (a.kind, b.kind):  # the held apple
+            other = b if a.kind == "sphere" else a
+            if other.link in _HELD_APPLE_MEETS:
+                out.append((i, j))
+        elif body(a.link) != body(b.link) and frozenset((body(a.link), body(b.link))) not in disabled:
+            out.append((i, j))
+    return out
+
+
+@numba.njit(cache=True)
+def _self_near(C, axis, bound, cap_half_radius, pairs):
+    """(pairs, n) bool: the samples where the two shapes of a self pair may touch: their bounding spheres
+    meet and, for each that is a capsule, the other's bounding sphere comes within its radius of its axis.
+    ``C`` / ``axis``: (shapes, n, 3) centres and unit axes (local z); ``bound``: bounding-sphere radii."""
+    n_pairs, n = pairs.shape[0], C.shape[1]
+    near = np.zeros((n_pairs, n), dtype=np.bool_)
+    for m in range(n_pairs):
+        i, j = pairs[m, 0], pairs[m, 1]
+        reach = bound[i] + bound[j]
+        for s in range(n):
+            dx, dy, dz = C[i, s, 0] - C[j, s, 0], C[i, s, 1] - C[j, s, 1], C[i, s, 2] - C[j, s, 2]
+            if dx * dx + dy * dy + dz * dz > reach * reach:
+                continue
+            ok = True
+            for a, b in ((i, j), (j, i)):
+                if cap_half_radius[a, 0] == 0.0:
+                    continue
+                h, r = cap_half_radius[a, 1], cap_half_radius[a, 2]
+                wx, wy, wz = C[b, s, 0] - C[a, s, 0], C[b, s, 1] - C[a, s, 1], C[b, s, 2] - C[a, s, 2]
+                t = wx * axis[a, s, 0] + wy * axis[a, s, 1] + wz * axis[a, s, 2]
+                t = min(h, max(-h, t))
+                ex, ey, ez = wx - t * axis[a, s, 0], wy - t * axis[a, s, 1], wz - t * axis[a, s, 2]
+                if ex * ex + ey * ey + ez * ez > (r + bound[b]) ** 2:
+                    ok = False
+                    break
+            near[m, s] = ok
+    return near
+
+
 def _overlap_matrix(lo: np.ndarray, hi: np.ndarray, prim_lo: np.ndarray, prim_hi: np.ndarray) -> np.ndarray:
     """(n, m) bool: box ``lo[i]..hi[i]`` overlaps box ``prim_lo[k]..prim_hi[k]``."""
     return np.all(lo[:, None, :] <= prim_hi[None], axis=2) & np.all(hi[:, None, :] >= prim_lo[None], axis=2)
@@ -215,6 +271,10 @@ class TrajectoryValidator:
         self.prim_hi = np.array([p[3] for p in prims]).reshape(-1, 3)
         self.prim_cell = np.array([p[4] for p in prims], dtype=bool)
         self.shapes = _validator_shapes(attached_radius_m)
+        self.self_pairs = _self_pairs(self.shapes)
+        # per shape: is a capsule, its half length and radius (0 for the other kinds), for _self_near
+        self._cap_half_radius = np.array([(1.0, sh.size[1], sh.size[0]) if sh.kind == "capsule" else (0.0, 0.0, 0.0)
+                                          for sh in self.shapes]).reshape(-1, 3)
 
     def samples(self, traj: JointTrajectory) -> tuple[np.ndarray, np.ndarray]:
         """Points on the trajectory's polyline (what the arm interpolates), evenly spaced along it so
@@ -237,6 +297,7 @@ class TrajectoryValidator:
         them first (``_near_points``); any other ``qs`` are asked about one by one."""
         poses = batched_link_poses(qs)
         found: list[tuple[int, str]] = []
+        posed: list[tuple[np.ndarray, np.ndarray, float]] = []  # per shape: centres, rotations, bounding radius
         for sh in self.shapes:
             T = _times_constant(poses[sh.link], sh.T_local)
             c, R = T[:, :3, 3], T[:, :3, :3]
@@ -250,6 +311,7 @@ class TrajectoryValidator:
             else:
                 bound = float(sh.size[0])
                 ext = np.full((len(qs), 3), bound)
+            posed.append((c, R, bound))
             if self.tree is not None:
                 # prefilter: the samples with a hard point within the shape's bounding sphere
                 # (_near_points), then (a capsule) of those, the ones with a point within its covering
@@ -278,6 +340,31 @@ class TrajectoryValidator:
                 res = fcl.CollisionResult()
                 if fcl.collide(obj, self.prims[k][1], fcl.CollisionRequest(), res):
                     found.append((int(i), f"{sh.link}~{self.prims[k][0]}"))
+                    break
+        found += self._self_hits(posed)
+        return found
+
+    def _self_hits(self, posed: list[tuple[np.ndarray, np.ndarray, float]]) -> list[tuple[int, str]]:
+        """(first sample, "link~link") for every self pair that touches somewhere in the posed samples. fcl's
+        exact test runs on the samples where the shapes' bounding spheres meet and, for a capsule, where the
+        other shape's bounding sphere comes within the capsule's radius of its axis (all pairs at once)."""
+        if not self.self_pairs:
+            return []
+        pairs = np.array(self.self_pairs, dtype=np.int64)
+        C = np.ascontiguousarray(np.stack([c for c, _, _ in posed]))  # (shapes, n, 3)
+        axis = np.ascontiguousarray(np.stack([R[:, :, 2] for _, R, _ in posed]))
+        near = _self_near(C, axis, np.array([b for _, _, b in posed]), self._cap_half_radius, pairs)
+        found = []
+        for m in np.nonzero(near.any(axis=1))[0]:
+            i, j = self.self_pairs[m]
+            (ci, Ri, _), (cj, Rj, _) = posed[i], posed[j]
+            oi = fcl.CollisionObject(self.shapes[i].fcl_geom, fcl.Transform())
+            oj = fcl.CollisionObject(self.shapes[j].fcl_geom, fcl.Transform())
+            for s in np.nonzero(near[m])[0]:
+                oi.setTransform(fcl.Transform(Ri[s], ci[s]))
+                oj.setTransform(fcl.Transform(Rj[s], cj[s]))
+                if fcl.collide(oi, oj, fcl.CollisionRequest(), fcl.CollisionResult()):
+                    found.append((int(s), f"{self.shapes[i].link}~{self.shapes[j].link}"))
                     break
         return found
 
