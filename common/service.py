@@ -220,17 +220,7 @@ def run_service(name: str, build: Build, argv: list[str] | None = None, *,
     session = open_session(transport_config_from_args(args))
     ctx = ServiceContext(name, ks, session, args)
 
-    previous: dict[signal.Signals, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        def _on_signal(signum: int, _frame: FrameType | None) -> None:
-            if ctx.stop_event.is_set():  # second signal: do not wait any longer
-                os._exit(130)
-            log.info("%s: signal %d, stopping", name, signum)
-            ctx.stop_event.set()
-
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            previous[sig] = signal.signal(sig, _on_signal)
-
+    signals = StopOnSignals(ctx.stop_event, name, second_exit_code=130).install()
     resources: list[Resource] = []
     token = None
     try:
@@ -247,11 +237,71 @@ def run_service(name: str, build: Build, argv: list[str] | None = None, *,
         with exit_watchdog(name, exit_timeout_s):
             errors = release(list(resources) + ([token] if token is not None else []))  # token goes first
             session.close()
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
+        signals.restore()
     for exc in errors:
         log.error("%s: releasing a resource failed: %r", name, exc)
     return 1 if errors else 0
+
+
+class StopOnSignals:
+    """Sets ``event`` on SIGTERM / SIGINT, for a process whose main thread waits for it.
+
+    The signal handler runs on the main thread between two bytecodes, which may be inside ``event.wait``
+    while that holds the event's lock; a handler that called ``event.set()`` there would wait for a lock
+    its own thread holds, for ever (seen: a service that never exited after SIGTERM, about one run in 20).
+    So the handler only writes the signal's number to a pipe, and a relay thread sets the event. A second
+    signal ends the process at once with ``second_exit_code`` when one is given. :meth:`install` does
+    nothing off the main thread (only it can install handlers); :meth:`restore` puts the previous
+    handlers back. Also a context manager."""
+
+    def __init__(self, event: threading.Event, name: str = "", signals: tuple[signal.Signals, ...] = (
+                 signal.SIGTERM, signal.SIGINT), second_exit_code: int | None = None) -> None:
+        self.event, self.name, self.signals, self.second_exit_code = event, name, signals, second_exit_code
+        self.received = 0  # signals handled (written by the handler only)
+        self._previous: dict[signal.Signals, Any] = {}
+        self._pipe: tuple[int, int] | None = None
+        self._relay: threading.Thread | None = None
+
+    def install(self) -> StopOnSignals:
+        if threading.current_thread() is not threading.main_thread() or self._pipe is not None:
+            return self
+        self._pipe = os.pipe()
+        self._relay = threading.Thread(target=self._relay_loop, args=(self._pipe[0],), daemon=True,
+                                       name=f"{self.name or 'stop'}-signals")
+        self._relay.start()
+        for sig in self.signals:
+            self._previous[sig] = signal.signal(sig, self._on_signal)
+        return self
+
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        # no locks here (see the class docstring): a counter, os._exit or a write to the pipe
+        self.received += 1
+        if self.received > 1 and self.second_exit_code is not None:
+            os._exit(self.second_exit_code)
+        if self._pipe is not None:
+            os.write(self._pipe[1], bytes([signum & 0xFF]))
+
+    def _relay_loop(self, fd: int) -> None:
+        while data := os.read(fd, 1):
+            log.info("%s: signal %d, stopping", self.name or "process", data[0])
+            self.event.set()
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+        if self._pipe is not None:
+            os.close(self._pipe[1])  # the relay reads the end of the pipe and returns
+            if self._relay is not None:
+                self._relay.join(timeout=2.0)
+            os.close(self._pipe[0])
+            self._pipe, self._relay = None, None
+
+    def __enter__(self) -> StopOnSignals:
+        return self.install()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.restore()
 
 
 # The C-level backstop behind exit_watchdog's timer: faulthandler's own thread, which needs no GIL.

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import threading
 import time
 from pathlib import Path
 
+from pomona.common.service import StopOnSignals
 from pomona.launch import Stack, StackConfig
 
 SHIPPED_MODEL = Path(__file__).resolve().parent.parent / "models"
@@ -46,8 +46,7 @@ def main(argv: list[str] | None = None) -> int:
                       perception=args.perception, time_factor=1.0 if args.real_time else 0.0,
                       orchestrator_args=orch, log_dir=str(out), echo=("orchestrator",), show_health=False)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    signals = StopOnSignals(stop, "demo").install()  # not Event.set() in the handler (see there)
     scene = args.scene or f"generated scene, seed {args.seed}"
     print(f"pomona demo: {scene}, perception={args.perception}, logs in {out}/", flush=True)
     stack = Stack(cfg)
@@ -77,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
                 break
     finally:
         stack.stop()
+        signals.restore()
     if summary_file.exists():
         s = json.loads(summary_file.read_text())
         from pomona.bench.harvest import SceneRun, metrics

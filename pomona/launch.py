@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from pomona.common.keys import KeySpace
+from pomona.common.service import StopOnSignals
 from pomona.common.transport import LivenessWatcher, open_session
 
 SERVICE_ORDER = ("sim", "camera", "perception", "planner", "arm", "orchestrator")
@@ -243,8 +244,7 @@ def main(argv: list[str] | None = None) -> int:
                       perception=args.perception, time_factor=args.time_factor, orchestrator=not args.no_orchestrator,
                       log_dir=args.logs, echo=("orchestrator",) if args.quiet else SERVICE_ORDER)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    signals = StopOnSignals(stop, "up").install()  # not Event.set() in the handler (see there)
     stack = Stack(cfg)
     print(f"[up] starting {', '.join(s.name for s in stack.specs)} (robot {cfg.robot_id}); Ctrl-C stops all",
           flush=True)
@@ -257,5 +257,6 @@ def main(argv: list[str] | None = None) -> int:
                 break
     finally:
         codes = stack.stop()
+        signals.restore()
         print(f"[up] stopped: {codes}", flush=True)
     return 0

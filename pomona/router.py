@@ -9,9 +9,9 @@ real router; the config files in ``deploy/zenoh/`` work for both.
 from __future__ import annotations
 
 import argparse
-import signal
 import threading
 
+from pomona.common.service import StopOnSignals
 from pomona.common.transport import TransportConfig, open_session
 
 
@@ -32,8 +32,7 @@ def main(argv: list[str]) -> int:
     listen = args.listen or ([] if args.config else ["tcp/0.0.0.0:7447"])
     cfg = build_config(listen, args.config, args.multicast)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    signals = StopOnSignals(stop, "router").install()  # not Event.set() in the handler (see there)
     session = open_session(cfg)
     where = ", ".join(cfg.listen) or f"the endpoints in {cfg.config_file}"
     print(f"[router] zid={session.zid()} listening on {where}", flush=True)
@@ -41,4 +40,5 @@ def main(argv: list[str]) -> int:
         stop.wait()
     finally:
         session.close()
+        signals.restore()
     return 0

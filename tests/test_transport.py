@@ -619,6 +619,53 @@ print("closed")
 """
 
 
+_SIGNAL_WHILE_WAITING = """
+import os, random, signal, sys, threading
+from pomona.common.service import StopOnSignals
+rng = random.Random(1)
+for i in range(int(sys.argv[1])):
+    ev = threading.Event()
+    with StopOnSignals(ev, "t"):
+        threading.Timer(rng.uniform(0.0, 0.003), os.kill, (os.getpid(), signal.SIGTERM)).start()
+        while not ev.wait(0):  # the main thread in and out of the event's lock, as a service's loop is
+            any(x < 0 for x in range(20))
+print("stopped", i + 1)
+"""
+
+
+def test_stop_on_signals_never_deadlocks_a_main_thread_waiting_on_the_event() -> None:
+    """SIGTERM lands while the main thread is inside ``Event.wait`` on the event it stops: the relay sets the
+    event every time. (A handler calling ``Event.set()`` itself, as the services did, hung this loop in 10 runs
+    of 10, within its first 50 signals in the 4 that counted them; and a service about once in 20 shutdowns.)"""
+    run = subprocess.run([sys.executable, "-c", _SIGNAL_WHILE_WAITING, "300"], capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 0 and run.stdout.split() == ["stopped", "300"], run.stderr[-3000:]
+
+
+def test_stop_on_signals_second_signal_exits_and_restore_puts_the_handlers_back() -> None:
+    code = """
+import os, signal, threading, time
+from pomona.common.service import StopOnSignals
+before = signal.getsignal(signal.SIGTERM)
+ev = threading.Event()
+with StopOnSignals(ev, "t", second_exit_code=130) as s:
+    assert signal.getsignal(signal.SIGTERM) == s._on_signal
+    os.kill(os.getpid(), signal.SIGTERM)
+    assert ev.wait(5.0) and s.received == 1
+assert signal.getsignal(signal.SIGTERM) is before
+ev2 = threading.Event()
+StopOnSignals(ev2, "t", second_exit_code=130).install()
+os.kill(os.getpid(), signal.SIGTERM)
+ev2.wait(5.0)
+print("first", flush=True)
+os.kill(os.getpid(), signal.SIGTERM)
+time.sleep(5.0)
+print("not reached")
+"""
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 130 and run.stdout.split() == ["first"], (run.returncode, run.stdout, run.stderr)
+
+
 def test_exit_watchdog_ends_a_hung_shutdown_with_the_stacks() -> None:
     hung = subprocess.run([sys.executable, "-c", _HANG_IN_WATCHDOG, "0.5", "hang"], capture_output=True,
                           text=True, timeout=60)

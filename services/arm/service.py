@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import threading
 import time
 
@@ -38,7 +37,7 @@ from pomona.common.messages import (
     StopReply,
     StopRequest,
 )
-from pomona.common.service import exit_watchdog
+from pomona.common.service import StopOnSignals, exit_watchdog
 from pomona.common.transport import TypedPublisher, declare_token, open_session, serve, subscribe
 
 from .drivers.base import ArmDriver, DriverError, GripperReading
@@ -221,8 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s arm %(levelname)s %(message)s")
     ks = KeySpace(args.robot_id)
     done = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
+    signals = StopOnSignals(done, "arm").install()  # not Event.set() in the handler (see there)
     session = open_session()
     service: ArmService | None = None
     driver: ArmDriver | None = None
@@ -249,4 +247,5 @@ def main(argv: list[str] | None = None) -> int:
             if driver is not None:
                 driver.close()
             session.close()
+        signals.restore()
     return 0

@@ -16,7 +16,6 @@ import argparse
 import collections
 import json
 import os
-import signal
 import sys
 import threading
 import time
@@ -25,7 +24,7 @@ from pathlib import Path
 from pomona.common.codec import MessageError
 from pomona.common.keys import KeySpace
 from pomona.common.messages import RgbdFrame
-from pomona.common.service import exit_watchdog
+from pomona.common.service import StopOnSignals, exit_watchdog
 from pomona.common.transport import TransportConfig, open_session, subscribe
 from tqdm import tqdm
 
@@ -99,8 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     folder.write_manifest(out, robot_id=args.robot_id, key=ks.camera_frame)
     rec = Recorder(out, args.count)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    signals = StopOnSignals(stop, "camera record").install()  # not Event.set() in the handler (see there)
     session = open_session(TransportConfig.from_env(base=TransportConfig(config_file=args.config)
                                                     if args.config else None))
     sub = subscribe(session, ks.camera_frame, RgbdFrame, rec.offer, on_error=rec.on_error)
@@ -122,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
             writer.join(timeout=10)
             progress.close()
             session.close()
+        signals.restore()
     print(json.dumps({"out": str(out), "written": rec.written, "dropped": rec.dropped,
                       "decode_errors": rec.decode_errors, "seconds": round(time.monotonic() - t0, 3)}))
     return 0 if rec.written > 0 else 1

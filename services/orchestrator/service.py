@@ -12,14 +12,13 @@ import argparse
 import json
 import logging
 import os
-import signal
 import sys
 import threading
 import time
 
 from pomona.common.keys import KeySpace
 from pomona.common.messages import FsmState, HarvestAttempt
-from pomona.common.service import exit_watchdog
+from pomona.common.service import StopOnSignals, exit_watchdog
 from pomona.common.transport import open_session
 
 from . import fsm
@@ -167,8 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = config_from_args(args)
     ks = KeySpace(args.robot_id)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    signals = StopOnSignals(stop, "orchestrator").install()  # not Event.set() in the handler (see there)
     printer = LivePrinter()
     session = open_session()
     runner = Runner(session, ks, cfg, on_transition=None if args.quiet else printer.state,
@@ -186,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
             runner.close()
             session.close()
             left = runner.join_threads(3.0)
+        signals.restore()
     rc = 0 if m.phase == fsm.Phase.DONE else 1
     if left:  # a thread still in zenoh would abort the interpreter's shutdown: leave without one
         log.warning("threads still running after the session closed: %s; exiting without the interpreter's "

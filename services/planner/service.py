@@ -23,7 +23,6 @@ import argparse
 import functools
 import logging
 import os
-import signal
 import threading
 import time
 from dataclasses import replace
@@ -41,7 +40,7 @@ from pomona.common.messages import (
     PlanReply,
     PlanRequest,
 )
-from pomona.common.service import StallWatch, exit_watchdog
+from pomona.common.service import StallWatch, StopOnSignals, exit_watchdog
 from pomona.common.transport import (
     LatchedPublisher,
     TransportConfig,
@@ -305,8 +304,7 @@ def main(argv: list[str] | None = None) -> int:
                                    checker=CheckerConfig(pad_m=args.pad_m, self_pad_m=args.pad_m))
     session = open_session(cfg)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    signals = StopOnSignals(stop, "planner").install()  # not Event.set() in the handler (see there)
     service = PlannerService(session, ks, scene_config, planner_config, memory_config)
     log.info("answering %s", ks.planner_plan)
     try:
@@ -316,6 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         with exit_watchdog("planner", 8.0):  # the worker gets 2 s to finish a plan
             service.close()
             session.close()
+        signals.restore()
     return 0
 
 
