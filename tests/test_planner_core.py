@@ -13,6 +13,7 @@ from pomona.common import robot as robot_lib
 from pomona.common import robot_description as rd
 from pomona.common.messages import ARM_JOINT_NAMES, PlanError, PlanRequest
 from pomona.services.planner import robot_model, timing
+from pomona.services.planner.checker import CollisionChecker
 from pomona.services.planner.core import PlanFailure, Planner, PlannerConfig, build_problem
 from pomona.services.planner.scene import build_scene, voxelize
 from pomona.services.planner.validator import (
@@ -497,3 +498,33 @@ def test_edges_certified_by_the_checker_pass_the_validator(world):
         else:
             n_blocked += 1
     assert n_free > 20 and n_blocked > 5
+
+
+def _param_samples_numpy(path: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The numpy that ``CollisionChecker.param_samples`` compiles (its version before session 18)."""
+    d = robot_model.displacement_bound_m(np.diff(path, axis=0))
+    u_pts = np.concatenate([[0.0], np.cumsum(d)])
+    if u_pts[-1] == 0.0:
+        return path[:1].copy(), np.zeros(1)
+    u = np.linspace(0.0, u_pts[-1], max(1, int(np.ceil(u_pts[-1] / step_m))) + 1)
+    return np.stack([np.interp(u, u_pts, path[:, j]) for j in range(path.shape[1])], axis=1), u
+
+
+def test_param_samples_equal_numpys_linspace_and_interp_to_the_bit() -> None:
+    rng = np.random.default_rng(31)
+    n_samples = 0
+    for t in range(3000):
+        m = int(rng.integers(2, 8))
+        path = rng.uniform(-3.0, 3.0, (m, 6))
+        if t % 5 == 0:
+            path[int(rng.integers(0, m))] = path[int(rng.integers(0, m))]  # a repeated waypoint
+        if t % 7 == 0:
+            path[:, int(rng.integers(0, 6))] = 0.5  # a joint that does not move
+        step = (0.012, 0.076, 0.5)[t % 3]
+        qs, u = CollisionChecker.param_samples(path, step)
+        ref_qs, ref_u = _param_samples_numpy(path, step)
+        assert np.array_equal(qs, ref_qs) and np.array_equal(u, ref_u), t
+        n_samples += len(u)
+    still = np.zeros((3, 6))
+    assert [a.shape for a in CollisionChecker.param_samples(still, 0.01)] == [(1, 6), (1,)]
+    assert n_samples > 100_000

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import coal
+import numba
 import numpy as np
 import pinocchio as pin
 from pomona.common import robot as robot_lib
@@ -260,19 +261,15 @@ class CollisionChecker:
             self.check_time_s += time.perf_counter() - t0
 
     # ---------------------------------------------------------------- edges and paths
-    def param_samples(self, path: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    @staticmethod
+    def param_samples(path: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray]:
         """Samples on a polyline, evenly spaced in its path parameter u (m): the cumulative
         displacement bound, so that no robot point moves more than |u_i - u_j| between samples i and j.
-        Both ends are included; no two samples are more than ``step_m`` apart in u."""
-        path = np.asarray(path, float)
-        d = rm.displacement_bound_m(np.diff(path, axis=0))
-        u_pts = np.concatenate([[0.0], np.cumsum(d)])
-        n = max(1, int(np.ceil(u_pts[-1] / step_m)))
-        u = np.linspace(0.0, u_pts[-1], n + 1)
-        if u_pts[-1] == 0.0:
-            return path[:1].copy(), np.zeros(1)
-        qs = np.stack([np.interp(u, u_pts, path[:, j]) for j in range(path.shape[1])], axis=1)
-        return qs, u
+        Both ends are included; no two samples are more than ``step_m`` apart in u. (Compiled: the
+        numpy of ``np.linspace`` and ``np.interp`` on the cumulative ``displacement_bound_m``, with the
+        same arithmetic; ``tests/test_planner_certify.py`` compares them.)"""
+        path = np.ascontiguousarray(path, dtype=np.float64)
+        return _param_samples(path, rm.displacement_bound_m(np.diff(path, axis=0)), float(step_m))
 
     def path_free(self, path: np.ndarray) -> bool:
         """Every point of a piecewise-linear joint path keeps ``validator_margin_m`` from the obstacles.
@@ -337,6 +334,45 @@ class CollisionChecker:
     def edge_free(self, qa: np.ndarray, qb: np.ndarray) -> bool:
         """Is the straight joint-space edge qa -> qb free (both ends included)?"""
         return self.path_free(np.stack([np.asarray(qa, float), np.asarray(qb, float)]))
+
+
+@numba.njit(cache=True)
+def _param_samples(path, bound_m, step_m):
+    """See ``CollisionChecker.param_samples``; ``bound_m``: each segment's displacement bound (m - 1,) (by
+    numpy: its dot product rounds as BLAS does). Returns (samples (n + 1, dof), u (n + 1,))."""
+    m, dof = path.shape
+    u_pts = np.zeros(m)
+    for i in range(1, m):
+        u_pts[i] = u_pts[i - 1] + bound_m[i - 1]
+    total = u_pts[m - 1]
+    if total == 0.0:
+        return path[:1].copy(), np.zeros(1)
+    n = max(1, int(np.ceil(total / step_m)))
+    u = np.empty(n + 1)
+    step = total / n  # as np.linspace(0, total, n + 1): i * step, and the end exactly
+    for i in range(n):
+        u[i] = i * step
+    u[n] = total
+    qs = np.empty((n + 1, dof))
+    k = 0  # as np.interp: the segment with u_pts[k] <= x < u_pts[k + 1]; x = total gives the last point
+    for i in range(n + 1):
+        x = u[i]
+        if x >= total:
+            for j in range(dof):
+                qs[i, j] = path[m - 1, j]
+            continue
+        while u_pts[k + 1] <= x:
+            k += 1
+        dx = u_pts[k + 1] - u_pts[k]
+        for j in range(dof):
+            slope = (path[k + 1, j] - path[k, j]) / dx
+            v = slope * (x - u_pts[k]) + path[k, j]
+            if np.isnan(v):
+                v = slope * (x - u_pts[k + 1]) + path[k + 1, j]
+                if np.isnan(v) and path[k, j] == path[k + 1, j]:
+                    v = path[k, j]
+            qs[i, j] = v
+    return qs, u
 
 
 def _distance_to_nearest(sorted_u: np.ndarray, x: np.ndarray) -> np.ndarray:
