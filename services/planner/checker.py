@@ -267,7 +267,7 @@ class CollisionChecker:
         displacement bound, so that no robot point moves more than |u_i - u_j| between samples i and j.
         Both ends are included; no two samples are more than ``step_m`` apart in u. (Compiled: the
         numpy of ``np.linspace`` and ``np.interp`` on the cumulative ``displacement_bound_m``, with the
-        same arithmetic; ``tests/test_planner_certify.py`` compares them.)"""
+        same arithmetic; ``tests/test_planner_core.py`` compares them.)"""
         path = np.ascontiguousarray(path, dtype=np.float64)
         return _param_samples(path, rm.displacement_bound_m(np.diff(path, axis=0)), float(step_m))
 
@@ -300,7 +300,8 @@ class CollisionChecker:
         if not (np.all(path >= LOWER) and np.all(path <= UPPER)):
             return False
         cfg = self.config
-        qc, uc = self.param_samples(path, cfg.coarse_step_m)
+        bound_m = rm.displacement_bound_m(np.diff(path, axis=0))  # shared by both levels' samples
+        qc, uc = _param_samples(path, bound_m, cfg.coarse_step_m)
         self.n_checks += len(qc)
         t0 = time.perf_counter()
         hit_c = np.zeros(len(qc), dtype=bool)
@@ -315,7 +316,7 @@ class CollisionChecker:
             hit_c[rest] = np.asarray(pin.computeCollisionsInParallel(1, self.coarse_pool, np.asfortranarray(qc[rest].T),
                                                                      True, False), dtype=bool)
         self.check_time_s += time.perf_counter() - t0
-        qf, uf = self.param_samples(path, cfg.step_m)
+        qf, uf = _param_samples(path, bound_m, cfg.step_m)
         if not hit_c.any():
             return self.self_batch_free(qf)
         free_u = uc[~hit_c]
