@@ -81,6 +81,9 @@ class IkProblem:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "T_base_target", frames.as_transform(self.T_base_target, "T_base_target"))
+        self._check_settings()
+
+    def _check_settings(self) -> None:
         if self.mode not in ("pose", "approach"):
             raise IkError(f"mode: expected 'pose' or 'approach', got {self.mode!r}")
         for name in ("position_tol_m", "rotation_tol_rad"):
@@ -93,6 +96,23 @@ class IkProblem:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise IkError(f"{name}: expected an int >= 1, got {v!r}")
+
+    @classmethod
+    def _of_rigid_transform(cls, T_base_target: np.ndarray, **settings: object) -> IkProblem:
+        """A problem whose ``T_base_target`` is a 4x4 float64 rigid transform by construction (a rotation
+        from :func:`frames.frame_from_z_axis` and a checked position): the settings are checked as usual,
+        the transform is not checked a second time (the planner builds tens of problems per request)."""
+        out = cls.__new__(cls)
+        values = {f.name: f.default for f in _SETTING_FIELDS}
+        unknown = sorted(set(settings) - set(values))
+        if unknown:
+            raise TypeError(f"IkProblem: unexpected arguments {unknown}; expected some of {sorted(values)}")
+        values.update(settings)
+        object.__setattr__(out, "T_base_target", T_base_target)
+        for name, v in values.items():
+            object.__setattr__(out, name, v)
+        out._check_settings()
+        return out
 
     def moved_to(self, position_m: object) -> IkProblem:
         """The same problem with the target moved to ``position_m`` (base_link), orientation kept: for
@@ -113,8 +133,15 @@ class IkProblem:
     @classmethod
     def from_position_and_axis(cls, position_m: object, approach_axis: object, **kwargs: object) -> IkProblem:
         """An ``"approach"`` problem: ``frame`` at ``position_m`` with its z along ``approach_axis`` (base_link)."""
-        T = frames.make_transform(frames.frame_from_z_axis(approach_axis), frames.as_vector3(position_m, "position_m"))
-        return cls(T_base_target=T, mode="approach", **kwargs)  # type: ignore[arg-type]
+        T = np.eye(4)
+        T[:3, :3] = frames.frame_from_z_axis(approach_axis)
+        T[:3, 3] = frames.as_vector3(position_m, "position_m")
+        if "mode" in kwargs:
+            raise TypeError("from_position_and_axis: mode is always 'approach'")
+        return cls._of_rigid_transform(T, mode="approach", **kwargs)
+
+
+_SETTING_FIELDS = tuple(f for f in dataclasses.fields(IkProblem) if f.name != "T_base_target")
 
 
 @dataclass(frozen=True)
@@ -413,7 +440,7 @@ class IkSolver:
         for tried, (ev, it) in enumerate(self._runs(problem, fid, given, lo, hi, rng), start=1):
             total_it += it
             if self._converged(ev, problem) and all(
-                    float(np.max(np.abs(ev.q - r.q))) > min_separation_rad for r in out):
+                    float(np.abs(ev.q - r.q).max()) > min_separation_rad for r in out):
                 out.append(IkResult(True, ev.q.copy(), ev.pos_err, ev.rot_err, total_it, tried, problem, "",
                                     tried - 1))
                 if len(out) >= max_solutions:

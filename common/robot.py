@@ -276,7 +276,7 @@ class Gen3Lite:
             raise RobotError(f"{name}: expected {self.nq} joint angles (rad), got {type(q).__name__}") from None
         if a.shape != (self.nq,):
             raise RobotError(f"{name}: expected shape ({self.nq},) joint angles (rad), got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise RobotError(f"{name}: expected finite joint angles, got {a.tolist()}")
         return a
 

@@ -202,6 +202,37 @@ def test_frame_from_z_axis_general_and_degenerate() -> None:
     np.testing.assert_allclose(R[:, 0], [1, 0, 0], atol=1e-12)
 
 
+def _frame_from_z_axis_numpy(z_axis: object, x_hint: object, parallel_tol: float = 1e-6) -> np.ndarray:
+    """frame_from_z_axis as it was written with numpy's vector calls (the reference of the scalar one)."""
+    z = np.asarray(z_axis, float)
+    z = z / np.linalg.norm(z)
+    h = np.asarray(x_hint, float)
+    nh = float(np.linalg.norm(h))
+    x = h / nh - np.dot(h / nh, z) * z if nh > 1e-12 else np.zeros(3)
+    if np.linalg.norm(x) <= parallel_tol:
+        for cand in np.eye(3):
+            if abs(float(np.dot(cand, z))) < 0.9:
+                x = cand - np.dot(cand, z) * z
+                break
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z])
+
+
+def test_frame_from_z_axis_matches_the_numpy_formulation() -> None:
+    rng = np.random.default_rng(RNG_SEED)
+    cases = [(rng.normal(size=3) * rng.uniform(1e-3, 1e3), rng.normal(size=3)) for _ in range(2000)]
+    cases += [(z, np.cross([0.0, 0.0, 1.0], z)) for z in rng.normal(size=(500, 3))]  # the grasp recipe
+    cases += [([0, 0, 1], [0, 0, 1]), ([0, 0, -2], [0, 0, 1]), ([1, 0, 0], [2, 0, 0]), ([0, 0, 1], [0, 0, 0]),
+              ([0, 0, 1], [1e-3, 0, 1]), ([0.3, 0.1, 0.9], (1.0, 0.0, 0.0))]
+    for z, hint in cases:
+        np.testing.assert_allclose(fr.frame_from_z_axis(z, hint), _frame_from_z_axis_numpy(z, hint), rtol=0,
+                                   atol=4 * np.finfo(np.float64).eps)
+    # list, tuple and integer inputs too; the result is a fresh float64 array
+    R = fr.frame_from_z_axis((0, 1, 0), [1, 0, 0])
+    assert R.dtype == np.float64 and R.shape == (3, 3)
+    np.testing.assert_array_equal(R, [[1, 0, 0], [0, 0, 1], [0, -1, 0]])
+
+
 def test_rotation_between_vectors() -> None:
     rng = np.random.default_rng(RNG_SEED)
     for _ in range(N):
@@ -250,6 +281,11 @@ def test_look_at() -> None:
         (lambda: fr.invert(np.eye(3)), r"expected shape \(4, 4\)"),
         (lambda: fr.compose(np.eye(4), np.ones((4, 4))), r"transforms\[1\]"),
         (lambda: fr.frame_from_z_axis([0, 0, 0]), "non-zero"),
+        (lambda: fr.frame_from_z_axis([0, 0, float("nan")]), "z_axis: expected finite"),
+        (lambda: fr.frame_from_z_axis([0, 1]), r"z_axis: expected shape \(3,\)"),
+        (lambda: fr.frame_from_z_axis("up"), "z_axis: expected a numeric array"),
+        (lambda: fr.frame_from_z_axis([0, 0, 1], [1, float("inf"), 0]), "x_hint: expected finite"),
+        (lambda: fr.frame_from_z_axis([0, 0, 1], [[1, 0, 0]]), r"x_hint: expected shape \(3,\)"),
         (lambda: fr.axis_angle_to_matrix([0, 0, 0], 1.0), "non-zero"),
         (lambda: fr.transform_points(np.eye(4), np.zeros((3, 4))), r"\(N, 3\)"),
         (lambda: fr.pose_to_matrix(np.eye(4)), "Pose message"),

@@ -3,6 +3,7 @@ unreachable ones fail cleanly with the problem attached; bad problems are refuse
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -135,11 +136,35 @@ def test_unreachable_fails_cleanly(robot: Gen3Lite, solver: IkSolver) -> None:
         (lambda: IkProblem(np.eye(4), position_tol_m=-1.0), "position_tol_m"),
         (lambda: IkProblem(np.eye(4), max_seeds=0), "max_seeds"),
         (lambda: IkProblem(np.eye(4), limit_margin_rad=2.0), "limit_margin_rad"),
+        (lambda: IkProblem.from_position_and_axis([0.3, 0, 0.3], [0, 0, 0]), "z_axis: expected a non-zero"),
+        (lambda: IkProblem.from_position_and_axis([0.3, 0, 0.3], [0, np.nan, 1]), "z_axis: expected finite"),
+        (lambda: IkProblem.from_position_and_axis([0.3, 0], [0, 0, 1]), r"position_m: expected shape \(3,\)"),
+        (lambda: IkProblem.from_position_and_axis([0.3, 0, 0.3], [0, 0, 1], max_iterations=0), "max_iterations"),
+        (lambda: IkProblem.from_position_and_axis([0.3, 0, 0.3], [0, 0, 1], rotation_tol_rad=np.inf),
+         "rotation_tol_rad"),
     ],
 )
 def test_bad_problems(make, match) -> None:
     with pytest.raises(ValueError, match=match):
         make()
+
+
+def test_problem_from_position_and_axis_equals_the_checked_constructor() -> None:
+    """The shortcut that skips checking its own rigid transform again builds the same problem as the
+    constructor that checks it, setting by setting; an unknown or conflicting argument is refused."""
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        p, axis = rng.uniform(-0.5, 0.5, 3), rng.normal(size=3)
+        settings = {"position_tol_m": float(rng.uniform(1e-5, 1e-3)), "max_seeds": int(rng.integers(1, 9))}
+        fast = IkProblem.from_position_and_axis(p, axis, **settings)
+        ref = IkProblem(fr.make_transform(fr.frame_from_z_axis(axis), p), mode="approach", **settings)
+        for f in dataclasses.fields(IkProblem):
+            np.testing.assert_array_equal(getattr(fast, f.name), getattr(ref, f.name), err_msg=f.name)
+        assert fast.T_base_target.dtype == np.float64 and fast.T_base_target.flags.writeable
+    with pytest.raises(TypeError, match="unexpected arguments"):
+        IkProblem.from_position_and_axis([0.3, 0, 0.3], [0, 0, 1], tolerance=1e-3)
+    with pytest.raises(TypeError, match="always 'approach'"):
+        IkProblem.from_position_and_axis([0.3, 0, 0.3], [0, 0, 1], mode="pose")
 
 
 def test_bad_solve_arguments(solver: IkSolver) -> None:

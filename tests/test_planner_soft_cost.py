@@ -8,7 +8,7 @@ import pytest
 from planner_scenes import oracle_scene
 from pomona.common import robot as robot_lib
 from pomona.common import robot_description as rd
-from pomona.services.planner.soft_cost import PROBE_FRAMES, leaf_cost, probe_points_base_m
+from pomona.services.planner.soft_cost import PROBE_FRAMES, leaf_cost, leaf_costs, probe_points_base_m
 
 
 def _pinocchio_points(qs: np.ndarray) -> np.ndarray:
@@ -35,6 +35,11 @@ def test_leaf_cost_counts_the_leaf_voxels_the_probes_touch():
     assert expected > 0  # some probes are in leaves
     assert leaf_cost(ps, qs) == expected
     assert leaf_cost(ps, qs[:0]) == 0
+    # one configuration at a time, as the planner's ranking of pre-grasps used to ask
+    per = leaf_costs(ps, qs)
+    assert per.shape == (400,) and per.sum() == expected
+    assert per.tolist() == [leaf_cost(ps, q[None, :]) for q in qs]
+    assert leaf_costs(ps, qs[:0]).shape == (0,)
 
 
 def test_bad_configurations_are_refused():

@@ -90,3 +90,19 @@ def test_time_toppra_engines_agree_and_bad_input_is_refused():
         assert timing.time_toppra(path, 0.8, "x", engine=engine, max_duration_s=0.5 * ours.duration_s) is None
         capped = timing.time_toppra(path, 0.8, "x", engine=engine, max_duration_s=1.01 * ours.duration_s)
         assert capped is not None and capped.duration_s == pytest.approx(ours.duration_s, rel=1e-3)
+
+
+def test_edge_durations_equal_edge_duration_to_the_bit() -> None:
+    """The batched durations rank goal candidates: each must be exactly edge_duration_s's value, including
+    joints that do not move and an edge that does not move at all."""
+    rng = np.random.default_rng(12)
+    q0 = rng.uniform(-2.0, 2.0, 6)
+    qs = q0 + rng.normal(scale=rng.uniform(1e-3, 2.0, (500, 1)), size=(500, 6))
+    qs[::7, 2] = q0[2]  # a joint that stays put
+    qs[::11, :4] = q0[:4]
+    qs[5] = q0  # no motion at all
+    for scale in (0.8, 1.0, 0.3):
+        got = timing.edge_durations_s(q0, qs, scale)
+        want = [timing.edge_duration_s(q0, q, scale) for q in qs]
+        assert got.tolist() == want
+    assert timing.edge_durations_s(q0, qs[:0], 0.8).shape == (0,)

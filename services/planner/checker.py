@@ -182,7 +182,7 @@ class CollisionChecker:
     # ---------------------------------------------------------------- configurations
     @staticmethod
     def within_limits(q: np.ndarray) -> bool:
-        return bool(np.all(q >= LOWER) and np.all(q <= UPPER))
+        return bool((q >= LOWER).all() and (q <= UPPER).all())
 
     def in_collision(self, q: np.ndarray) -> bool:
         """True if ``q`` collides (with padding) or breaks a joint limit."""
@@ -224,7 +224,7 @@ class CollisionChecker:
         (``path_free`` orders its samples nearest a coarse hit first) costs a few chunks, not a certificate
         of every sample. The verdict is that of checking every configuration."""
         qs = np.asarray(qs, dtype=np.float64)
-        if not (np.all(qs >= LOWER) and np.all(qs <= UPPER)):
+        if not ((qs >= LOWER).all() and (qs <= UPPER).all()):
             self.n_checks += qs.shape[0]
             return False
         t0 = time.perf_counter()
@@ -297,7 +297,7 @@ class CollisionChecker:
         return verdict
 
     def _path_free(self, path: np.ndarray) -> bool:
-        if not (np.all(path >= LOWER) and np.all(path <= UPPER)):
+        if not ((path >= LOWER).all() and (path <= UPPER).all()):
             return False
         cfg = self.config
         bound_m = rm.displacement_bound_m(np.diff(path, axis=0))  # shared by both levels' samples

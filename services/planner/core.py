@@ -38,7 +38,7 @@ from pomona.services.planner.goals import (
 )
 from pomona.services.planner.ompl_planner import PlanningFailed, plan_joint_path
 from pomona.services.planner.scene import SHOULDER_CENTRE_BASE_M, PlanningScene, SceneConfig
-from pomona.services.planner.soft_cost import leaf_cost, line_leaf_voxels
+from pomona.services.planner.soft_cost import leaf_cost, leaf_costs, line_leaf_voxels
 from pomona.services.planner.validator import TrajectoryValidator
 
 LOWER_J1, UPPER_J1 = float(rd.lower_limits_rad()[0]), float(rd.upper_limits_rad()[0])
@@ -454,7 +454,7 @@ class Planner:
                 raise PlanFailure(PlanError.NO_IK, f"no IK for tool_frame at {np.round(tgt.position_base_m, 3)}",
                                   problem)
             # fastest first: the time of the direct (straight joint-space, rest-to-rest) move there
-            sols.sort(key=lambda q: timing.edge_duration_s(q0, q, s))
+            sols = [sols[i] for i in np.argsort(timing.edge_durations_s(q0, np.stack(sols), s), kind="stable")]
             free = [q for q in sols if not chk.in_collision(q)]
             if not free:
                 raise PlanFailure(PlanError.GOAL_IN_COLLISION, f"all {len(sols)} IK solutions collide", problem)
@@ -577,15 +577,17 @@ class Planner:
                 continue
             any_roll = solve_many(self.ik, pre, seeds)
             level = level_rolls(self.ik, pre, any_roll, q0, req.speed_scale)  # fingers closing level first
-            free_roll = [q for q in any_roll if all(np.max(np.abs(q - o)) > 0.05 for o in level)]
+            free_roll = [q for q in any_roll if all(np.abs(q - o).max() > 0.05 for o in level)]
             sols = level + free_roll
             n_ik += len(sols)
             found += sols
             # fastest pre-grasp first (the direct move's time under the velocity and acceleration limits; a free
             # roll counts extra), lazily checked
-            sols.sort(key=lambda q: timing.edge_duration_s(q0, q, req.speed_scale)
-                      + cfg.leaf_weight_s * leaf_cost(self.scene, q[None, :])
-                      + (0.0 if any(q is l_ for l_ in level) else cfg.free_roll_penalty_s))
+            if sols:  # (sols = level + free_roll: the first len(level) are the level ones)
+                qs = np.stack(sols)
+                cost = (timing.edge_durations_s(q0, qs, req.speed_scale) + cfg.leaf_weight_s * leaf_costs(self.scene, qs)
+                        + np.where(np.arange(len(sols)) < len(level), 0.0, cfg.free_roll_penalty_s))
+                sols = [sols[i] for i in np.argsort(cost, kind="stable")]
             # (pre-grasp, approach line, its checker, the retreat's), fastest first; the first one whose
             # direct edge from the start is free ends the search (the same pick as checking the direct
             # edges of the first three valid ones, with fewer checks)

@@ -133,10 +133,11 @@ def level_rolls(solver: IkSolver, target: IkTarget, sols: list[np.ndarray], q_fr
                 if LOWER[5] <= q6 <= UPPER[5]:
                     qq = q.copy()
                     qq[5] = q6
-                    if all(np.max(np.abs(qq - o)) > 0.05 for o in cands):
+                    if all(np.abs(qq - o).max() > 0.05 for o in cands):
                         cands.append(qq)
-        cands.sort(key=lambda qq: timing.edge_duration_s(q_from, qq, speed_scale))
-        out += cands[:max_per_side]
+        if cands:
+            order = np.argsort(timing.edge_durations_s(q_from, np.stack(cands), speed_scale), kind="stable")
+            out += [cands[i] for i in order[:max_per_side]]
     return out
 
 
@@ -158,7 +159,11 @@ def approach_axes(axis: np.ndarray, cone_deg: float, steps: int = 2) -> list[np.
     return out
 
 
+_SEED_LOWER, _SEED_UPPER = LOWER * 0.9, UPPER * 0.9
+
+
 def default_seeds(start: np.ndarray, rng: np.random.Generator, n_random: int) -> list[np.ndarray]:
     seeds = [np.asarray(start, float), np.array(rd.NAMED_POSES["home"])]
-    seeds += [rng.uniform(LOWER * 0.9, UPPER * 0.9) for _ in range(n_random)]
+    # one draw of (n_random, 6): the same numbers as n_random draws of 6, in the same order
+    seeds += list(rng.uniform(_SEED_LOWER, _SEED_UPPER, size=(n_random, 6))) if n_random > 0 else []
     return seeds

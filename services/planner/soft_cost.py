@@ -47,6 +47,14 @@ def leaf_cost(scene: PlanningScene, qs: np.ndarray) -> int:
     return int(np.count_nonzero(scene.soft_occupied(probe_points_base_m(np.asarray(qs)))))
 
 
+def leaf_costs(scene: PlanningScene, qs: np.ndarray) -> np.ndarray:
+    """(n,) int: :func:`leaf_cost` of each configuration of ``qs`` (n, 6) alone, in one pass."""
+    qs = np.asarray(qs, np.float64).reshape(-1, 6)
+    if scene.n_soft_voxels == 0 or len(qs) == 0:
+        return np.zeros(len(qs), dtype=np.int64)
+    return np.count_nonzero(scene.soft_occupied(probe_points_base_m(qs)), axis=1).astype(np.int64)
+
+
 def line_leaf_voxels(scene: PlanningScene, grasp_base_m: np.ndarray, approach: np.ndarray, backoff_m: float,
                      step_m: float = 0.01) -> int:
     """Leaf voxels on the straight tool path from the pre-grasp to the grasp (no IK needed)."""

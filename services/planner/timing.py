@@ -42,7 +42,7 @@ def _rest_to_rest_time(d: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarra
 
 def lower_bound_s(q0: np.ndarray, q1: np.ndarray, speed_scale: float) -> float:
     v, a = limits(speed_scale)
-    return float(np.max(_rest_to_rest_time(q1 - q0, v, a)))
+    return float(_rest_to_rest_time(q1 - q0, v, a).max())
 
 
 def edge_duration_s(q0: np.ndarray, q1: np.ndarray, speed_scale: float) -> float:
@@ -53,11 +53,31 @@ def edge_duration_s(q0: np.ndarray, q1: np.ndarray, speed_scale: float) -> float
     return _edge_profile(np.asarray(q1, float) - np.asarray(q0, float), v, a)[2]
 
 
+def edge_durations_s(q0: np.ndarray, qs: np.ndarray, speed_scale: float) -> np.ndarray:
+    """(n,): :func:`edge_duration_s` from ``q0`` to each of ``qs`` (n, 6) in one pass; each value is the
+    one :func:`edge_duration_s` gives, to the bit (the same operations, elementwise), so candidates sort
+    the same way (``tests/test_planner_topp.py`` checks it)."""
+    v, a = limits(speed_scale)
+    qs = np.asarray(qs, float).reshape(-1, 6)
+    if len(qs) == 0:
+        return np.zeros(0)
+    ad = np.abs(qs - np.asarray(q0, float))
+    nz = ad > 1e-12
+    with np.errstate(divide="ignore"):
+        sv = np.where(nz, v / ad, np.inf).min(axis=1)
+        sa = np.where(nz, a / ad, np.inf).min(axis=1)
+    moving = nz.any(axis=1)
+    sv, sa = np.where(moving, sv, 1.0), np.where(moving, sa, 1.0)
+    tri = sv * sv / sa >= 1.0
+    out = np.where(tri, 2.0 * np.sqrt(1.0 / sa), 1.0 / sv + sv / sa)
+    return np.where(moving, out, 0.0)
+
+
 def _edge_profile(dq: np.ndarray, v: np.ndarray, a: np.ndarray) -> tuple[float, float, float]:
     """Path-parameter limits (sdot_max, sddot_max) and duration of a synchronised trapezoid."""
     ad = np.abs(dq)
     nz = ad > 1e-12
-    if not np.any(nz):
+    if not nz.any():
         return 1.0, 1.0, 0.0
     sv = float(np.min(v[nz] / ad[nz]))
     sa = float(np.min(a[nz] / ad[nz]))
