@@ -221,6 +221,7 @@ def warm_up() -> float:
     solver.solve(problem, seeds=[home])
     p = problem.T_base_target[:3, 3]
     solver.track_line(problem, home, p, p + 0.001, 2, 0.15)
+    solver.solve_all(problem, seeds=[home, home])
     return time.perf_counter() - t0
 
 
@@ -386,12 +387,31 @@ class IkSolver:
         return IkResult(False, q, ev.pos_err, ev.rot_err, 0, 0, problem, "out_of_reach")
 
     def _runs(self, problem: IkProblem, fid: int, given: list[np.ndarray], lo: np.ndarray, hi: np.ndarray,
-              rng: np.random.Generator | int | None) -> Iterator[tuple[_Outcome, int]]:
-        """(final evaluation, iterations) for each seed in turn: the given ones, then random ones."""
+              rng: np.random.Generator | int | None, batch_given: bool = False) -> Iterator[tuple[_Outcome, int]]:
+        """(final evaluation, iterations) for each seed in turn: the given ones, then random ones.
+
+        ``batch_given``: with the compiled backend, run every given seed first in one call (for a caller
+        that uses most of them, as ``solve_all`` does); each outcome is the one its own run gives."""
         gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-        for k in range(max(problem.max_seeds, len(given))):
+        start = 0
+        if batch_given and self.backend != "python" and len(given) > 1:
+            yield from self._solve_from_each(given, problem, fid, lo, hi)
+            start = len(given)
+        for k in range(start, max(problem.max_seeds, len(given))):
             q0 = given[k] if k < len(given) else gen.uniform(lo, hi)
             yield self._solve_from(q0, problem, fid, lo, hi)
+
+    def _solve_from_each(self, seeds: list[np.ndarray], problem: IkProblem, fid: int, lo: np.ndarray,
+                         hi: np.ndarray) -> list[tuple[_Outcome, int]]:
+        """:meth:`_solve_from` for each seed, in one compiled call (:func:`ik_kernel.lm_run_many`)."""
+        chain = self._chain(fid)
+        Q0 = np.ascontiguousarray(np.stack(seeds), dtype=np.float64)
+        Q, errors, its = np.empty_like(Q0), np.empty((len(seeds), 3)), np.empty(len(seeds), dtype=np.int64)
+        _kernel().lm_run_many(
+            Q0, lo, hi, problem.T_base_target, problem.mode == "approach", problem.position_tol_m,
+            problem.rotation_tol_rad, problem.max_iterations, chain[0], chain[1], chain[2], self.initial_damping,
+            self.max_step_rad, self.stall_window, self.stall_ratio, Q, errors, its)
+        return [(_Outcome(Q[k], *errors[k].tolist()), int(its[k])) for k in range(len(seeds))]
 
     def solve(self, problem: IkProblem, seeds: Iterable[object] = (),
               rng: np.random.Generator | int | None = 0,
@@ -437,7 +457,7 @@ class IkSolver:
             return []
         out: list[IkResult] = []
         total_it = 0
-        for tried, (ev, it) in enumerate(self._runs(problem, fid, given, lo, hi, rng), start=1):
+        for tried, (ev, it) in enumerate(self._runs(problem, fid, given, lo, hi, rng, batch_given=True), start=1):
             total_it += it
             if self._converged(ev, problem) and all(
                     float(np.abs(ev.q - r.q).max()) > min_separation_rad for r in out):

@@ -320,6 +320,21 @@ def lm_run(q0, lo, hi, Tt, approach, pos_tol, rot_tol, max_iter, M_joint, n_used
 
 
 @numba.njit(cache=True)
+def lm_run_many(Q0, lo, hi, Tt, approach, pos_tol, rot_tol, max_iter, M_joint, n_used, M_frame,
+                initial_damping, max_step, stall_window, stall_ratio, Q_out, errors_out, iterations_out):
+    """:func:`lm_run` from each seed ``Q0[k]`` in turn, in one call (``IkSolver.solve_all``): ``Q_out[k]``
+    <- its final configuration, ``errors_out[k]`` <- (position error, rotation error, squared error),
+    ``iterations_out[k]`` <- its iterations. Each run is exactly the one :func:`lm_run` makes alone."""
+    q = np.empty(Q0.shape[1])
+    for k in range(Q0.shape[0]):
+        pos, rot, cost, it = lm_run(Q0[k], lo, hi, Tt, approach, pos_tol, rot_tol, max_iter, M_joint, n_used,
+                                    M_frame, initial_damping, max_step, stall_window, stall_ratio, q)
+        Q_out[k, :] = q
+        errors_out[k, 0], errors_out[k, 1], errors_out[k, 2] = pos, rot, cost
+        iterations_out[k] = it
+
+
+@numba.njit(cache=True)
 def track_line(q_from, lo, hi, Tt, approach, pos_tol, rot_tol, max_iter, M_joint, n_used, M_frame,
                initial_damping, max_step, stall_window, stall_ratio, start, d, ts, max_joint_step, max_halvings,
                reach_centre, reach_bound, q_out):

@@ -3,6 +3,8 @@ against pinocchio's, and whole IK runs against the Python reference loop (same s
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -94,6 +96,34 @@ def test_compiled_runs_equal_the_python_reference(robot: Gen3Lite, mode: str) ->
             assert abs(fa.iterations - fb.iterations) <= max(3, 0.1 * fb.iterations)
             assert abs(fa.position_error_m - fb.position_error_m) <= 1e-6
     assert n_solutions > 60  # the comparison covered converged runs, not only failures
+
+
+def test_solve_all_runs_its_given_seeds_in_one_call_with_the_same_results(robot: Gen3Lite) -> None:
+    """solve_all runs the given seeds in one compiled call (lm_run_many): each run must be the very one that
+    a solve from that seed alone makes (q to the bit, iterations), and the distinct converged ones come in
+    seed order with the running iteration count."""
+    solver = IkSolver(Gen3Lite())
+    rng = np.random.default_rng(SEED + 4)
+    n_solutions = 0
+    for k in range(40):
+        T = robot.fk(robot.random_q(rng))
+        if k % 5 == 0:
+            T[:3, 3] *= 1.3  # some seeds fail or stall
+        seeds = [robot.random_q(rng) for _ in range(7)]
+        problem = IkProblem(T, mode="approach" if k % 2 else "pose", max_seeds=len(seeds))
+        batched = solver.solve_all(problem, seeds, rng=None, max_solutions=8, min_separation_rad=0.05)
+        one = dataclasses.replace(problem, max_seeds=1)
+        alone = [solver.solve(one, [s], rng=None) for s in seeds]
+        want, total = [], 0
+        for i, r in enumerate(alone):
+            total += r.iterations
+            if r.success and all(np.abs(r.q - w[1]).max() > 0.05 for w in want):
+                want.append((i, r.q, total))
+        assert [(r.seed_index, r.iterations) for r in batched] == [(i, it) for i, _, it in want]
+        for r, (_, q, _) in zip(batched, want, strict=True):
+            np.testing.assert_array_equal(r.q, q)
+        n_solutions += len(batched)
+    assert n_solutions > 40
 
 
 def test_limits_and_other_frames_hold_in_the_compiled_loop(robot: Gen3Lite) -> None:
