@@ -15,6 +15,7 @@ from pomona.common.messages import ARM_JOINT_NAMES, PlanError, PlanRequest
 from pomona.services.planner import robot_model, timing
 from pomona.services.planner.checker import CollisionChecker
 from pomona.services.planner.core import PlanFailure, Planner, PlannerConfig, build_problem
+from pomona.services.planner.goals import IkTarget, out_of_reach
 from pomona.services.planner.scene import build_scene, voxelize
 from pomona.services.planner.validator import (
     TrajectoryValidator,
@@ -474,6 +475,18 @@ def test_bad_problems_raise_with_the_problem(world):
     with pytest.raises(PlanFailure) as ei:
         planner.solve(build_problem(PlanRequest("x", bad_start, "joints", joints_rad=Q_START), ps, cfg))
     assert ei.value.error is PlanError.START_IN_COLLISION
+
+
+def test_an_apple_out_of_reach_is_refused_before_any_checker_is_built(world):
+    _, ps = world
+    cfg = PlannerConfig()
+    planner = Planner(ps, cfg)
+    far = max(ps.apples.values(), key=lambda a: np.linalg.norm(a.centre_base_m))
+    assert out_of_reach(IkTarget(far.centre_base_m, far.approach_base))
+    with pytest.raises(PlanFailure) as ei:
+        planner.solve(build_problem(PlanRequest("far", Q_START, "apple", apple_id=far.apple_id), ps, cfg))
+    assert ei.value.error is PlanError.NO_IK and f"apple {far.apple_id} is out of reach" in ei.value.message
+    assert planner._checkers == {}  # (about 25 ms each on this scene)
 
 
 def test_edges_certified_by_the_checker_pass_the_validator(world):

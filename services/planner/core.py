@@ -424,6 +424,11 @@ class Planner:
             if held == 0.0 and target is not None:
                 held = round(self.scene.apples[target].radius_m, 4)
         label = {"joints": "to_goal", "box": "to_box", "pose": "to_pose"}.get(req.target_kind, "to_pregrasp")
+        if req.target_kind == "apple" and target is not None:
+            # refused before any checker is built (20-30 ms for an apple that ``prepare`` left out)
+            apple = self.scene.apples[target]
+            if out_of_reach(IkTarget(apple.centre_base_m, apple.approach_base)):
+                raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id} is out of reach", problem)
         chk = self.checker(target, held, cluster_soft=target is not None)
         prefix: list[tuple[str, CollisionChecker, np.ndarray]] = []
         if chk.in_collision(q0):
@@ -510,9 +515,7 @@ class Planner:
         that can be planned with the usual room keeps that plan; only an apple that cannot gets a
         tighter one. The tight pass has only what is left of the request's timeout."""
         cfg, req = problem.config, problem.request
-        apple = self.scene.apples[req.apple_id]
-        if out_of_reach(IkTarget(apple.centre_base_m, apple.approach_base)):
-            raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id} is out of reach", problem)
+        apple = self.scene.apples[req.apple_id]  # (one out of reach was refused by ``solve``)
         pts = self.scene.hard_points_base_m
         inside = int(np.count_nonzero(np.linalg.norm(pts - apple.centre_base_m, axis=1) < 0.8 * apple.radius_m))
         if inside >= cfg.embedded_min_points:  # hard points in the apple's core: it is stuck in a branch or pole
