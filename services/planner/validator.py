@@ -188,41 +188,71 @@ def _self_near(C, axis, bound, cap_half_radius, pairs):
     return near
 
 
-def _overlap_matrix(lo: np.ndarray, hi: np.ndarray, prim_lo: np.ndarray, prim_hi: np.ndarray) -> np.ndarray:
-    """(n, m) bool: box ``lo[i]..hi[i]`` overlaps box ``prim_lo[k]..prim_hi[k]``."""
-    return np.all(lo[:, None, :] <= prim_hi[None], axis=2) & np.all(hi[:, None, :] >= prim_lo[None], axis=2)
-
-
 def aabb_overlaps(lo: np.ndarray, hi: np.ndarray, prim_lo: np.ndarray, prim_hi: np.ndarray,
                   prim_ok: np.ndarray | None = None, block: int = 32) -> tuple[np.ndarray, np.ndarray]:
     """(sample i, primitive k) for every overlap of the boxes ``lo[i]..hi[i]`` (n, 3) with
     ``prim_lo[k]..prim_hi[k]`` (m, 3), in row-major order (by i, then k), as ``np.nonzero`` of the full
     n x m overlap matrix gives them. The union of all the boxes is tested first, then blocks of ``block``
     consecutive samples with their union box, so only primitives near a block are tested sample by
-    sample. ``prim_ok`` (m,) masks out primitives."""
+    sample. ``prim_ok`` (m,) masks out primitives. (Compiled: ``_aabb_overlaps``; the tests hold it to
+    the full matrix.)"""
     n, m = lo.shape[0], prim_lo.shape[0]
     if n == 0 or m == 0:
         return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
-    keep = np.arange(m) if prim_ok is None else np.nonzero(prim_ok)[0]
-    # first the union of all the boxes (most shapes sweep nowhere near most primitives)
-    keep = keep[_overlap_matrix(lo.min(axis=0)[None], hi.max(axis=0)[None], prim_lo[keep], prim_hi[keep])[0]]
-    if not len(keep):
-        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
-    nb = -(-n // block)
-    pad = nb * block - n
-    lo_b = np.concatenate([lo, np.repeat(lo[-1:], pad, axis=0)]).reshape(nb, block, 3).min(axis=1)
-    hi_b = np.concatenate([hi, np.repeat(hi[-1:], pad, axis=0)]).reshape(nb, block, 3).max(axis=1)
-    near = _overlap_matrix(lo_b, hi_b, prim_lo[keep], prim_hi[keep])
-    out_i, out_k = [], []
-    for b in np.nonzero(near.any(axis=1))[0]:
-        ks = keep[near[b]]
-        s0, s1 = b * block, min(n, (b + 1) * block)
-        ii, jj = np.nonzero(_overlap_matrix(lo[s0:s1], hi[s0:s1], prim_lo[ks], prim_hi[ks]))
-        out_i.append(ii + s0)
-        out_k.append(ks[jj])
-    if not out_i:
-        return np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp)
-    return np.concatenate(out_i), np.concatenate(out_k)
+    ok = np.ones(m, dtype=np.bool_) if prim_ok is None else np.ascontiguousarray(prim_ok, dtype=np.bool_)
+    f = np.float64
+    i, k = _aabb_overlaps(np.ascontiguousarray(lo, f), np.ascontiguousarray(hi, f), np.ascontiguousarray(prim_lo, f),
+                          np.ascontiguousarray(prim_hi, f), ok, max(1, int(block)))
+    return i.astype(np.intp, copy=False), k.astype(np.intp, copy=False)
+
+
+@numba.njit(cache=True)
+def _boxes_meet(alo, ahi, blo, bhi):
+    return (alo[0] <= bhi[0] and alo[1] <= bhi[1] and alo[2] <= bhi[2]
+            and ahi[0] >= blo[0] and ahi[1] >= blo[1] and ahi[2] >= blo[2])
+
+
+@numba.njit(cache=True)
+def _aabb_overlaps(lo, hi, prim_lo, prim_hi, prim_ok, block):
+    """See ``aabb_overlaps``: the union box, then each block's union box, then each sample of a block
+    against the primitives that met the block's box, in order."""
+    n, m = lo.shape[0], prim_lo.shape[0]
+    ulo, uhi = lo[0].copy(), hi[0].copy()
+    for i in range(1, n):
+        for a in range(3):
+            ulo[a] = min(ulo[a], lo[i, a])
+            uhi[a] = max(uhi[a], hi[i, a])
+    keep = np.empty(m, dtype=np.int64)
+    nk = 0
+    for k in range(m):
+        if prim_ok[k] and _boxes_meet(ulo, uhi, prim_lo[k], prim_hi[k]):
+            keep[nk] = k
+            nk += 1
+    out_i = np.empty(n * nk, dtype=np.int64)
+    out_k = np.empty(n * nk, dtype=np.int64)
+    count = 0
+    near = np.empty(nk, dtype=np.int64)
+    blo, bhi = np.empty(3), np.empty(3)
+    for s0 in range(0, n, block):
+        s1 = min(n, s0 + block)
+        blo[:] = lo[s0]
+        bhi[:] = hi[s0]
+        for i in range(s0 + 1, s1):
+            for a in range(3):
+                blo[a] = min(blo[a], lo[i, a])
+                bhi[a] = max(bhi[a], hi[i, a])
+        nn = 0
+        for j in range(nk):
+            if _boxes_meet(blo, bhi, prim_lo[keep[j]], prim_hi[keep[j]]):
+                near[nn] = keep[j]
+                nn += 1
+        for i in range(s0, s1):
+            for j in range(nn):
+                if _boxes_meet(lo[i], hi[i], prim_lo[near[j]], prim_hi[near[j]]):
+                    out_i[count] = i
+                    out_k[count] = near[j]
+                    count += 1
+    return out_i[:count].copy(), out_k[:count].copy()
 
 
 class TrajectoryValidator:
