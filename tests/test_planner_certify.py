@@ -11,7 +11,12 @@ import pytest
 from planner_scenes import oracle_scene
 from pomona.common import robot_description as rd
 from pomona.services.planner import certify
-from pomona.services.planner.checker import CheckerConfig, CollisionChecker, single_apple_occupancy
+from pomona.services.planner.checker import (
+    CheckerConfig,
+    CollisionChecker,
+    apple_occupancy,
+    single_apple_occupancy,
+)
 from pomona.sim.generate import START_JOINTS_RAD
 
 SEED = 1003
@@ -83,14 +88,19 @@ def test_the_pyramid_holds_every_hard_voxel_the_checkers_use(scene) -> None:
 def test_apple_bounds_hold_every_apple_voxel_box_of_the_kept_apples(scene) -> None:
     """Every corner of every voxel box of a kept apple's octree voxels lies in its grown sphere or petiole
     capsule (the box is convex, and so are they... each box lies in one of the two, checked by its corners
-    against the one its centre is nearer); the left-out apples are not in the bounds."""
+    against the one its centre is nearer); the left-out apples are not in the bounds, nor the apples out of
+    the workspace, which the checker's octree leaves out too (and they are in this scene)."""
     ids = sorted(scene.apples)
     left_out = (ids[0], ids[1])
     bounds = certify.AppleBounds(scene, left_out)
-    assert len(bounds.radius) == len(ids) - 2
+    kept = [aid for aid in ids[2:] if scene.apple_in_workspace(aid)]
+    assert 0 < len(kept) < len(ids) - 2
+    assert len(bounds.radius) == len(kept)
+    octree_voxels = apple_occupancy(scene, left_out)
+    assert len(octree_voxels) == sum(len(single_apple_occupancy(scene, aid)) for aid in kept)
     half = scene.config.apple_resolution_m / 2
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * half
-    for k, aid in enumerate(ids[2:]):
+    for k, aid in enumerate(kept):
         a = scene.apples[aid]
         assert np.allclose(bounds.centre[k], a.centre_base_m)
         boxes = single_apple_occupancy(scene, aid)[:, None, :] + corners[None]  # (n, 8, 3)

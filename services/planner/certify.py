@@ -83,7 +83,8 @@ class AppleBounds:
 
     def __init__(self, scene: PlanningScene, left_out: tuple[int | None, ...]) -> None:
         grow = scene.config.apple_resolution_m * SQRT3
-        kept = [a for aid, a in sorted(scene.apples.items()) if aid not in left_out]
+        # the apples of the checker's octree (``checker.apple_occupancy``): the ones in the workspace
+        kept = [a for aid, a in sorted(scene.apples.items()) if aid not in left_out and scene.apple_in_workspace(aid)]
         self.centre = np.array([a.centre_base_m for a in kept], dtype=np.float64).reshape(-1, 3)
         self.radius = np.array([a.radius_m + grow for a in kept], dtype=np.float64)
         self.petiole_p0 = np.array([a.petiole_p0_base_m for a in kept], dtype=np.float64).reshape(-1, 3)

@@ -386,12 +386,8 @@ def apple_occupancy(scene: PlanningScene, left_out: tuple[int | None, ...]) -> n
     """Centres of the voxels (``apple_resolution_m``) that intersect a non-target apple sphere (exact
     voxel-vs-sphere test) or may intersect its petiole (centre within radius + half a voxel diagonal).
     Duplicates between apples are harmless to the octree."""
-    from pomona.services.planner.scene import SHOULDER_CENTRE_BASE_M
-
-    ws = scene.config.workspace_radius_m
-    parts = [single_apple_occupancy(scene, aid) for aid, a in scene.apples.items() if aid not in left_out
-             and np.linalg.norm(a.centre_base_m - SHOULDER_CENTRE_BASE_M) - a.radius_m
-             - np.linalg.norm(a.petiole_p1_base_m - a.centre_base_m) <= ws]  # others are out of the robot's reach
+    parts = [single_apple_occupancy(scene, aid) for aid in scene.apples
+             if aid not in left_out and scene.apple_in_workspace(aid)]  # others are out of the robot's reach
     return np.concatenate(parts) if parts else np.zeros((0, 3))
 
 

@@ -148,6 +148,13 @@ class PlanningScene:
             cache[resolution_m] = voxelize(self.hard_points_base_m, resolution_m)
         return cache[resolution_m]
 
+    def apple_in_workspace(self, apple_id: int) -> bool:
+        """Can any part of the apple (its sphere and its petiole) lie within ``workspace_radius_m`` of the
+        shoulder? The checker's apple octree holds only such apples, and so the certificate's apple bounds."""
+        a = self.apples[apple_id]
+        return bool(np.linalg.norm(a.centre_base_m - SHOULDER_CENTRE_BASE_M) - a.radius_m
+                    - np.linalg.norm(a.petiole_p1_base_m - a.centre_base_m) <= self.config.workspace_radius_m)
+
     def hard_points_excluding(self, apple_id: int | None, margin_m: float | None = None) -> np.ndarray:
         return self._excluding(self.hard_points_base_m, apple_id, margin_m)
 
