@@ -18,10 +18,13 @@ from pomona.services.planner.core import PlanFailure, Planner, PlannerConfig, bu
 from pomona.services.planner.goals import IkTarget, out_of_reach
 from pomona.services.planner.scene import build_scene, voxelize
 from pomona.services.planner.validator import (
+    _FRAME_INDEX,
     TrajectoryValidator,
+    _validator_shapes,
     aabb_overlaps,
     batched_link_poses,
     link_poses,
+    posed_shapes,
 )
 from pomona.sim.generate import START_JOINTS_RAD
 
@@ -59,6 +62,21 @@ def test_validator_fk_matches_pinocchio():
     for _ in range(20):
         q = rng.uniform(rd.lower_limits_rad(), rd.upper_limits_rad())
         np.testing.assert_allclose(link_poses(q)["tool_frame"], rob.fk(q, "tool_frame"), atol=1e-9)
+
+
+def test_validator_shape_poses_equal_the_batched_link_poses():
+    """The compiled pass that poses the validator's shapes gives the products of batched_link_poses (numpy),
+    for every shape of a validator with a held apple, at random configurations and at the limits."""
+    rng = np.random.default_rng(4)
+    lo, hi = rd.lower_limits_rad(), rd.upper_limits_rad()
+    qs = np.concatenate([rng.uniform(lo, hi, (300, 6)), [lo, hi, np.zeros(6)]])
+    shapes = _validator_shapes(0.04)
+    frame = np.array([_FRAME_INDEX[sh.link] for sh in shapes])
+    got = posed_shapes(qs, frame, np.stack([sh.T_local for sh in shapes]))
+    poses = batched_link_poses(qs)
+    assert got.shape == (len(shapes), len(qs), 4, 4)
+    for h, sh in enumerate(shapes):
+        np.testing.assert_allclose(got[h], poses[sh.link] @ sh.T_local, rtol=0, atol=1e-14)
 
 
 def test_lipschitz_constants_bound_displacement():

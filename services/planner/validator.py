@@ -111,6 +111,55 @@ def batched_link_poses(qs: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
+# the frames of link_poses in one array: base_link, the joints' child links, then the fixed frames (each
+# after its parent, as link_poses computes them)
+_FRAME_NAMES = ("base_link", *(j.child for j in rd.ARM_JOINTS), *_FIXED)
+_FRAME_INDEX = {name: i for i, name in enumerate(_FRAME_NAMES)}
+_JOINT_ORIGIN_STACK = np.ascontiguousarray(np.stack(_JOINT_ORIGINS))
+_FIXED_PARENT = np.array([_FRAME_INDEX[parent] for parent, _ in _FIXED.values()], dtype=np.int64)
+_FIXED_T = np.ascontiguousarray(np.stack([Tf for _, Tf in _FIXED.values()])).reshape(-1, 4, 4)
+
+
+def posed_shapes(qs: np.ndarray, frame_index: np.ndarray, T_local: np.ndarray) -> np.ndarray:
+    """(shapes, n, 4, 4): T_base_shape of each shape (on frame ``_FRAME_NAMES[frame_index[h]]``, at
+    ``T_local[h]`` in it) at each configuration of ``qs`` (n, 6). The products of ``batched_link_poses``
+    compiled into one pass; ``tests/test_planner_core.py`` holds the two together."""
+    qs = np.ascontiguousarray(qs, dtype=np.float64).reshape(-1, 6)
+    out = np.empty((len(frame_index), len(qs), 4, 4))
+    _posed_shapes(qs, _JOINT_ORIGIN_STACK, _FIXED_PARENT, _FIXED_T, frame_index, T_local, out)
+    return out
+
+
+@numba.njit(cache=True)
+def _matmul4(A, B, out):
+    for i in range(4):
+        for j in range(4):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j] + A[i, 3] * B[3, j]
+
+
+@numba.njit(cache=True)
+def _posed_shapes(qs, joint_origin, fixed_parent, fixed_T, frame_index, T_local, out):
+    nj, nfix = joint_origin.shape[0], fixed_T.shape[0]
+    F = np.empty((1 + nj + nfix, 4, 4))
+    A = np.empty((4, 4))
+    for s in range(qs.shape[0]):
+        F[0] = 0.0
+        for d in range(4):
+            F[0, d, d] = 1.0
+        for k in range(nj):
+            _matmul4(F[k], joint_origin[k], A)  # then the turn about the joint's z axis mixes columns 0 and 1
+            c, sn = np.cos(qs[s, k]), np.sin(qs[s, k])
+            for i in range(4):
+                F[k + 1, i, 0] = A[i, 0] * c + A[i, 1] * sn
+                F[k + 1, i, 1] = A[i, 1] * c - A[i, 0] * sn
+                F[k + 1, i, 2] = A[i, 2]
+                F[k + 1, i, 3] = A[i, 3]
+        for f in range(nfix):
+            _matmul4(F[fixed_parent[f]], fixed_T[f], F[1 + nj + f])
+        for h in range(frame_index.shape[0]):
+            _matmul4(F[frame_index[h]], T_local[h], out[h, s])
+
+
 def _times_constant(T: np.ndarray, M: np.ndarray) -> np.ndarray:
     """T[i] @ M for a stack T (n, 4, 4) and one M (4, 4), as one (4n, 4) x (4, 4) product."""
     return (T.reshape(-1, 4) @ M).reshape(T.shape)
@@ -301,6 +350,8 @@ class TrajectoryValidator:
         self.prim_hi = np.array([p[3] for p in prims]).reshape(-1, 3)
         self.prim_cell = np.array([p[4] for p in prims], dtype=bool)
         self.shapes = _validator_shapes(attached_radius_m)
+        self._shape_frame = np.array([_FRAME_INDEX[sh.link] for sh in self.shapes], dtype=np.int64)
+        self._shape_T_local = np.ascontiguousarray(np.stack([sh.T_local for sh in self.shapes]), dtype=np.float64)
         self.self_pairs = _self_pairs(self.shapes)
         # per shape: is a capsule, its half length and radius (0 for the other kinds), for _self_near
         self._cap_half_radius = np.array([(1.0, sh.size[1], sh.size[0]) if sh.kind == "capsule" else (0.0, 0.0, 0.0)
@@ -325,11 +376,10 @@ class TrajectoryValidator:
         ``consecutive``: ``qs`` are :meth:`samples` of one trajectory (no robot point moves more than
         ``resolution_m`` from one to the next), which lets the KD-tree prefilter ask about blocks of
         them first (``_near_points``); any other ``qs`` are asked about one by one."""
-        poses = batched_link_poses(qs)
+        T_shapes = posed_shapes(qs, self._shape_frame, self._shape_T_local)
         found: list[tuple[int, str]] = []
         posed: list[tuple[np.ndarray, np.ndarray, float]] = []  # per shape: centres, rotations, bounding radius
-        for sh in self.shapes:
-            T = _times_constant(poses[sh.link], sh.T_local)
+        for sh, T in zip(self.shapes, T_shapes, strict=True):
             c, R = T[:, :3, 3], T[:, :3, :3]
             if sh.kind == "capsule":
                 r, h = sh.size
