@@ -150,8 +150,9 @@ class Planner:
         self._relaxed: dict[tuple[int | None, float], CollisionChecker] = {}
 
     def warm_up(self) -> float:
-        """Load (or compile) the compiled loops now: the IK's and the free-space certificate's, so that
-        the first plan request does not pay for them (seconds, once per process); returns the seconds."""
+        """Load (or compile) the compiled loops now: the IK's, the free-space certificate's and the
+        validator's, so that the first plan request does not pay for them (seconds, once per process);
+        returns the seconds."""
         t0 = time.perf_counter()
         ik_lib.warm_up()
         topp.warm_up()
@@ -159,6 +160,8 @@ class Planner:
         chk = self.checker(None)
         chk.in_collision(home)
         chk.path_free(np.stack([home, home + 0.01]))
+        if self.config.validate:
+            self.validator(None).validate(timing.time_linear(np.stack([home, home + 0.01]), 1.0, "warm_up"))
         return time.perf_counter() - t0
 
     def cluster_mates(self, apple_id: int) -> tuple[int, ...]:
