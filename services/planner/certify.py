@@ -208,7 +208,6 @@ class Certifier:
                         p.shapes, p.origin, p.resolution_m, self.hole, self.boxes, a.centre, a.radius, a.petiole_p0,
                         a.petiole_p1, a.petiole_radius, env_margin_m, self_margin_m)
 
-
     def self_free(self, qs: np.ndarray, self_margin_m: float) -> np.ndarray:
         """(n,) bool: True where configuration ``qs[i]`` certainly keeps more than ``self_margin_m`` between the
         shapes of every self pair (the obstacles are not looked at)."""
@@ -402,4 +401,3 @@ def _certify_self(qs, M_joint, centre, radius, shape_range, shape_joint, shape_c
         out[s] = _self_clear(T_joint, centre, radius, shape_range, shape_joint, shape_world, shape_radius, shape_pairs,
                              self_margin, world, posed)
     return out
-

@@ -1,9 +1,10 @@
 """An independent check of a final trajectory, with python-fcl and a KD-tree of the raw hard points.
 
 Shares no code with ``checker.py`` (nor with ``common/robot.py``, which the checker uses): its own
-forward kinematics in numpy straight from ``common/robot_description``'s numbers, its own unpadded
-shapes, the raw hard points instead of the checker's voxels (a point inside a robot shape is a hit),
-exact fcl apple spheres, petiole cylinders and cell boxes. It samples the timed trajectory itself,
+forward kinematics straight from ``common/robot_description``'s numbers (in numpy, ``batched_link_poses``,
+and compiled for its shapes, ``posed_shapes``), its own unpadded shapes, the raw hard points instead of
+the checker's voxels (a point inside a robot shape is a hit), exact fcl apple spheres, petiole cylinders
+and cell boxes. It samples the timed trajectory itself,
 refined so that no robot point moves more than ``resolution_m`` (4 mm) between samples (a Lipschitz
 bound with its own constants). Self-collision too: every pair of shapes on different bodies except the
 adjacent ones of ``robot_description.DISABLED_COLLISION_PAIRS`` (the camera and fingers count as the gripper
@@ -353,6 +354,7 @@ class TrajectoryValidator:
         self._shape_frame = np.array([_FRAME_INDEX[sh.link] for sh in self.shapes], dtype=np.int64)
         self._shape_T_local = np.ascontiguousarray(np.stack([sh.T_local for sh in self.shapes]), dtype=np.float64)
         self.self_pairs = _self_pairs(self.shapes)
+        self._self_pair_array = np.array(self.self_pairs, dtype=np.int64).reshape(-1, 2)
         # per shape: is a capsule, its half length and radius (0 for the other kinds), for _self_near
         self._cap_half_radius = np.array([(1.0, sh.size[1], sh.size[0]) if sh.kind == "capsule" else (0.0, 0.0, 0.0)
                                           for sh in self.shapes]).reshape(-1, 3)
@@ -430,10 +432,10 @@ class TrajectoryValidator:
         other shape's bounding sphere comes within the capsule's radius of its axis (all pairs at once)."""
         if not self.self_pairs:
             return []
-        pairs = np.array(self.self_pairs, dtype=np.int64)
         C = np.ascontiguousarray(np.stack([c for c, _, _ in posed]))  # (shapes, n, 3)
         axis = np.ascontiguousarray(np.stack([R[:, :, 2] for _, R, _ in posed]))
-        near = _self_near(C, axis, np.array([b for _, _, b in posed]), self._cap_half_radius, pairs)
+        near = _self_near(C, axis, np.array([b for _, _, b in posed]), self._cap_half_radius,
+                          self._self_pair_array)
         found = []
         for m in np.nonzero(near.any(axis=1))[0]:
             i, j = self.self_pairs[m]
