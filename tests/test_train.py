@@ -262,3 +262,60 @@ def test_batches_from_worker_processes_train_and_devices_are_checked(tmp_path):
             resolve_device("cuda")
         with pytest.raises(ValueError, match="no CUDA device"):
             train(samples, samples[:1], tmp_path, dataclasses.replace(cfg, device="cuda", workers=0), progress=False)
+
+
+def test_small_apple_boost_grows_as_the_apple_shrinks_and_is_capped():
+    from pomona.services.perception.train import small_apple_boost
+
+    inst = np.full((60, 80), -1, np.int32)
+    inst[0:50, 0:60] = 0  # 3000 px: no boost at ref 3000
+    inst[0:10, 70:80] = 1  # 100 px: sqrt(30) = 5.48, capped at 4
+    inst[50:60, 0:75] = 2  # 750 px: sqrt(4) = 2
+    f = small_apple_boost(inst, 4.0, 3000.0)
+    assert f.dtype == np.float32 and f.shape == inst.shape
+    assert np.all(f[inst == 0] == 1.0) and np.all(f[inst == 1] == 4.0)
+    np.testing.assert_allclose(f[inst == 2], 2.0, rtol=1e-6)
+    assert np.all(f[inst < 0] == 1.0)
+    assert np.all(small_apple_boost(inst, 1.0, 3000.0) == 1.0)  # off
+
+
+def test_weighted_cross_entropy_is_torchs_with_a_unit_factor_and_the_weighted_mean_otherwise():
+    import torch
+    from pomona.services.perception.train import weighted_cross_entropy
+
+    g = torch.Generator().manual_seed(3)
+    logits = torch.randn(2, 5, 7, 9, generator=g, dtype=torch.float64)
+    labels = torch.randint(0, 5, (2, 7, 9), generator=g)
+    cw = torch.tensor([1.0, 2.0, 2.0, 6.0, 1.0], dtype=torch.float64)
+    ref = torch.nn.functional.cross_entropy(logits, labels, weight=cw)
+    ones = torch.ones(2, 7, 9, dtype=torch.float64)
+    torch.testing.assert_close(weighted_cross_entropy(logits, labels, cw, ones), ref, rtol=1e-12, atol=0)
+    assert weighted_cross_entropy(logits, labels, cw, None) == ref
+    factor = 1.0 + torch.rand(2, 7, 9, generator=g, dtype=torch.float64)
+    logp = torch.log_softmax(logits, dim=1)
+    num = den = 0.0
+    for b in range(2):  # the weighted mean written out pixel by pixel
+        for y in range(7):
+            for x in range(9):
+                c = int(labels[b, y, x])
+                w = float(cw[c] * factor[b, y, x])
+                num += -float(logp[b, c, y, x]) * w
+                den += w
+    assert abs(float(weighted_cross_entropy(logits, labels, cw, factor)) - num / den) < 1e-12
+
+
+def test_small_apple_boost_flags_train_and_refuse_bad_values(tmp_path):
+    from pomona.services.perception.train import build_parser, config_from_args
+
+    cfg = config_from_args(build_parser().parse_args(["--data", "d", "--out", "o", "--small-apple-boost", "3",
+                                                      "--small-apple-ref-px", "2000"]))
+    assert cfg.small_apple_boost == 3.0 and cfg.small_apple_ref_px == 2000.0
+    assert config_from_args(build_parser().parse_args(["--data", "d", "--out", "o"])).small_apple_boost == 1.0
+    for flag, bad in (("--small-apple-boost", "0.5"), ("--small-apple-boost", "nan"), ("--small-apple-ref-px", "0")):
+        with pytest.raises(SystemExit, match=flag.lstrip("-")):
+            config_from_args(build_parser().parse_args(["--data", "d", "--out", "o", flag, bad]))
+    samples = [toy_sample(i, 96, 128) for i in range(4)]
+    cfg = TrainConfig(epochs=1, steps_per_epoch=3, batch=2, crop_hw=(96, 128), warmup_steps=1, augment=NO_AUGMENT,
+                      seed=0, small_apple_boost=4.0)
+    result = train(samples, samples[:1], tmp_path, cfg, progress=False)  # the boosted loss trains
+    assert np.isfinite(result["history"][-1]["train"]["ce"])

@@ -68,6 +68,11 @@ class TrainConfig:
     warmup_steps: int = 50
     class_weights: tuple[float, ...] = DEFAULT_CLASS_WEIGHTS
     dice_weight: float = 0.5
+    # > 1: the cross-entropy of an apple's pixels is weighted up the smaller the apple is in the crop, by
+    # min(small_apple_boost, sqrt(small_apple_ref_px / area)) (1: every apple pixel alike, the plain
+    # class-weighted mean); small and border-cut apples are most of the semantic misses
+    small_apple_boost: float = 1.0
+    small_apple_ref_px: float = 3000.0
     heat_weight: float = 1.0
     offset_weight: float = 1.0
     # > 0: validate and save an exponential moving average of the weights (this decay per step; BatchNorm
@@ -144,9 +149,31 @@ def soft_dice(logits: torch.Tensor, labels: torch.Tensor, cls: int) -> torch.Ten
     return 1 - (2 * inter + 1) / (p.sum() + t.sum() + 1)
 
 
+def small_apple_boost(inst: np.ndarray, boost: float, ref_px: float) -> np.ndarray:
+    """(H, W) float32 factor on each pixel's cross-entropy: ``min(boost, sqrt(ref_px / area))`` on the pixels
+    of an apple instance of ``area`` pixels (never below 1), 1 elsewhere."""
+    out = np.ones(inst.size, np.float32)
+    flat = inst.ravel()
+    sel = flat >= 0
+    if boost > 1.0 and sel.any():
+        _, inverse, counts = np.unique(flat[sel], return_inverse=True, return_counts=True)
+        out[sel] = np.clip(np.sqrt(ref_px / counts), 1.0, boost)[inverse]
+    return out.reshape(inst.shape)
+
+
+def weighted_cross_entropy(logits: torch.Tensor, labels: torch.Tensor, class_weights: torch.Tensor,
+                           pixel_factor: torch.Tensor | None) -> torch.Tensor:
+    """Class-weighted cross-entropy, the mean over pixels weighted by ``class_weights[label]`` times
+    ``pixel_factor`` (None: 1, torch's own weighted mean)."""
+    if pixel_factor is None:
+        return nnf.cross_entropy(logits, labels, weight=class_weights)
+    w = class_weights[labels] * pixel_factor
+    return (nnf.cross_entropy(logits, labels, reduction="none") * w).sum() / w.sum()
+
+
 def compute_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], cfg: TrainConfig) -> dict[str, torch.Tensor]:
     weights = torch.tensor(cfg.class_weights, dtype=torch.float32, device=out["semantic"].device)
-    ce = nnf.cross_entropy(out["semantic"], batch["class"], weight=weights)
+    ce = weighted_cross_entropy(out["semantic"], batch["class"], weights, batch.get("pixel_factor"))
     dice = soft_dice(out["semantic"], batch["class"], int(PixelClass.METAL_WIRE))
     heat = focal_heatmap_loss(out["heatmap"][:, 0], batch["heat"])
     w = batch["offset_weight"]
@@ -177,7 +204,8 @@ class BatchSampler:
         return _triple(self.samples[int(self.rng.integers(len(self.samples)))])
 
     def next(self) -> dict[str, torch.Tensor]:
-        imgs, clss, heats, offs, ws = [], [], [], [], []
+        imgs, clss, heats, offs, ws, factors = [], [], [], [], [], []
+        boost = self.cfg.small_apple_boost > 1.0
         for _ in range(self.cfg.batch):
             s = self.samples[int(self.rng.integers(len(self.samples)))]
             rgb, cls, inst = self.aug(_triple(s), self._other)
@@ -187,14 +215,19 @@ class BatchSampler:
             heats.append(heat)
             offs.append(off)
             ws.append(w)
+            if boost:
+                factors.append(small_apple_boost(inst, self.cfg.small_apple_boost, self.cfg.small_apple_ref_px))
         x = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).float().div_(127.5).sub_(1.0)
-        return {
+        batch = {
             "image": x.contiguous(memory_format=torch.channels_last),
             "class": torch.from_numpy(np.stack(clss)).long(),
             "heat": torch.from_numpy(np.stack(heats)),
             "offset": torch.from_numpy(np.stack(offs)),
             "offset_weight": torch.from_numpy(np.stack(ws)),
         }
+        if boost:
+            batch["pixel_factor"] = torch.from_numpy(np.stack(factors))
+        return batch
 
 
 class _WorkerBatches(torch.utils.data.IterableDataset):
@@ -512,6 +545,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cross-entropy weights of leaves, apple, branch, metal_wire, background "
                         f"(default {','.join(f'{w:g}' for w in DEFAULT_CLASS_WEIGHTS)})")
     p.add_argument("--dice-weight", type=float, default=None, help="weight of the wires' soft Dice (default 0.5)")
+    p.add_argument("--small-apple-boost", type=float, default=None, metavar="B",
+                   help="weigh up the cross-entropy of small apples' pixels, at most B times (default 1: off)")
+    p.add_argument("--small-apple-ref-px", type=float, default=None, metavar="A",
+                   help="an apple of A pixels or more in the crop gets no boost (default 3000)")
     p.add_argument("--augment", default=None, help="JSON dict overriding AugmentConfig fields")
     p.add_argument("--model", default=None, help="JSON dict overriding ModelConfig fields")
     p.add_argument("--hpo", type=int, default=0, metavar="N", help="run an Optuna search of N trials instead")
@@ -540,6 +577,14 @@ def config_from_args(a: argparse.Namespace) -> TrainConfig:
         loss["class_weights"] = parse_class_weights(a.class_weights)
     if a.dice_weight is not None:
         loss["dice_weight"] = a.dice_weight
+    if a.small_apple_boost is not None:
+        if not (math.isfinite(a.small_apple_boost) and a.small_apple_boost >= 1.0):
+            raise SystemExit(f"--small-apple-boost: expected a number >= 1 (1: off), got {a.small_apple_boost}")
+        loss["small_apple_boost"] = a.small_apple_boost
+    if a.small_apple_ref_px is not None:
+        if not (math.isfinite(a.small_apple_ref_px) and a.small_apple_ref_px > 0):
+            raise SystemExit(f"--small-apple-ref-px: expected a positive number of pixels, got {a.small_apple_ref_px}")
+        loss["small_apple_ref_px"] = a.small_apple_ref_px
     return TrainConfig(epochs=a.epochs, steps_per_epoch=a.steps_per_epoch, batch=a.batch, crop_hw=parse_crop(a.crop),
                        optimizer=a.optimizer, lr=lr, weight_decay=a.weight_decay, seed=a.seed, threads=a.threads,
                        warmup_steps=a.warmup_steps, ema_decay=a.ema, device=a.device, workers=a.workers,
