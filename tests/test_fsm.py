@@ -307,6 +307,16 @@ def test_max_scene_updates_bounds_the_run():
     assert sum(isinstance(c, UpdateScene) for c in w.log) == 2
 
 
+def test_a_failed_scene_update_does_not_count_against_max_scene_updates():
+    # the update that failed (perception unreachable for a moment) is retried, and the run still gets
+    # its two scenes: it is not stopped for "max_scene_updates" after one real update
+    w = World([apple(1)], grasp_fail={1: 99}, scene_fail=1)
+    m, _ = run(w, FsmConfig(max_scene_updates=2, max_failures_per_apple=10))
+    assert m.phase == Phase.DONE and "stopped after 2 scene updates" in m.detail
+    assert m.scene_updates == 2
+    assert sum(isinstance(c, UpdateScene) for c in w.log) == 3
+
+
 def test_place_plan_is_retried_then_recovers():
     m = Machine(config=FsmConfig(max_step_retries=1))
     m = _drive_to(m, Phase.PLACE, "plan")
@@ -374,17 +384,80 @@ def test_stop_in_every_state(phase, sub):
     assert step(m2, Start(t_s=100.0)) == (m2, [])
 
 
+@pytest.mark.parametrize("service", ["arm", "perception"])
 @pytest.mark.parametrize("phase,sub", ACTIVE)
-def test_lost_service_in_every_state_waits_then_restarts_from_setup(phase, sub):
+def test_lost_service_in_every_state_waits_then_restarts_from_setup(phase, sub, service):
+    if phase == Phase.PLACE and service not in fsm.PLACE_NEEDS:
+        pytest.skip("a loss that PLACE does not need is deferred: see the tests below")
     m = _drive_to(Machine(), phase, sub)
     pending = m.pending
-    m2, cmds = step(m, ServiceLost(service="perception", t_s=5.0))
+    m2, cmds = step(m, ServiceLost(service=service, t_s=5.0))
     assert m2.phase == Phase.WAIT_SERVICES and m2.queue == () and isinstance(cmds[-1], StopArm)
     # the reply that was in flight is stale now and is ignored
     stale = GripperDone(cid=pending, ok=True, t_s=5.1)
     assert step(m2, stale) == (m2, [])
     m3, cmds = step(m2, ServicesReady(t_s=6.0))
     assert m3.phase == Phase.SETUP and isinstance(cmds[0], OpenGripper)
+
+
+def _answer_until(m: Machine, cmds: list[fsm.Command], w: World, done) -> tuple[Machine, list[fsm.Command]]:
+    """Answer the machine's commands from ``w`` until ``done(m)``; returns the machine and every command."""
+    seen: list[fsm.Command] = list(cmds)
+    pending = [c for c in cmds if not isinstance(c, RecordAttempt)]
+    while not done(m):
+        assert pending, f"stuck in {m.phase}/{m.sub}"
+        ev = w.answer(pending.pop(0))
+        if ev is not None:
+            m, new = step(m, ev)
+            seen.extend(new)
+            pending.extend(c for c in new if not isinstance(c, RecordAttempt | StopArm))
+    return m, seen
+
+
+@pytest.mark.parametrize("sub", ["plan", "execute", "release"])
+def test_perception_lost_while_placing_lets_the_place_finish_then_waits(sub):
+    # the apple is in the hand and the box needs only the planner and the arm: the place goes on and
+    # is recorded as it happened, and only then does the machine wait for perception
+    m = _drive_to(Machine(), Phase.PLACE, sub)
+    m2, cmds = step(m, ServiceLost(service="perception", t_s=5.0))
+    assert (m2.phase, m2.sub, m2.pending) == (Phase.PLACE, sub, m.pending) and cmds == []
+    w = World([apple(1), apple(2, x=0.2)])
+    first = {"plan": PlanBox(cid=m.pending), "execute": Execute(cid=m.pending, plan="box"),
+             "release": OpenGripper(cid=m.pending)}[sub]
+    m3, seen = _answer_until(m2, [first], w, lambda x: x.phase != Phase.PLACE)
+    recs = [c for c in seen if isinstance(c, RecordAttempt)]
+    assert [r.outcome for r in recs] == ["placed"]
+    assert m3.phase == Phase.WAIT_SERVICES and "perception" in m3.detail and isinstance(seen[-1], StopArm)
+    assert not any(isinstance(c, PlanHome | PlanApple) for c in seen)  # the next phase's command was not issued
+    m4, cmds = step(m3, ServicesReady(t_s=9.0))
+    assert m4.phase == Phase.SETUP and isinstance(cmds[0], OpenGripper)
+
+
+def test_perception_back_before_the_place_ends_carries_on():
+    m = _drive_to(Machine(), Phase.PLACE, "execute")
+    m, _ = step(m, ServiceLost(service="perception", t_s=5.0))
+    m, cmds = step(m, ServicesReady(t_s=5.5))
+    assert m.deferred_loss == "" and cmds == []
+    m, cmds = step(m, ExecuteDone(cid=m.pending, ok=True, t_s=6.0))
+    m, cmds = step(m, GripperDone(cid=m.pending, ok=True, t_s=6.1))
+    assert [c.outcome for c in cmds if isinstance(c, RecordAttempt)] == ["placed"]
+    assert m.phase == Phase.PLAN_AND_EXECUTE and isinstance(cmds[-1], PlanApple)  # batch: the next apple
+
+
+def test_perception_lost_while_a_place_fails_waits_after_the_failed_try_is_recorded():
+    m = _drive_to(Machine(config=FsmConfig(max_step_retries=0)), Phase.PLACE, "plan")
+    m, _ = step(m, ServiceLost(service="perception", t_s=5.0))
+    m, cmds = step(m, PlanDone(cid=m.pending, ok=False, error="no_path", t_s=5.2))
+    assert [c.outcome for c in cmds if isinstance(c, RecordAttempt)] == ["place_failed"]
+    assert m.phase == Phase.WAIT_SERVICES and isinstance(cmds[-1], StopArm)
+    assert not any(isinstance(c, OpenGripper) for c in cmds)  # RECOVER's first command was not issued
+
+
+def test_the_arm_lost_while_placing_stops_at_once():
+    m = _drive_to(Machine(), Phase.PLACE, "execute")
+    m2, cmds = step(m, ServiceLost(service="arm", t_s=5.0))
+    assert m2.phase == Phase.WAIT_SERVICES and isinstance(cmds[-1], StopArm)
+    assert [c.outcome for c in cmds if isinstance(c, RecordAttempt)] == ["aborted"]
 
 
 @pytest.mark.parametrize("phase,sub", ACTIVE)

@@ -205,7 +205,8 @@ def test_link_down_mid_harvest_holds_the_arm_and_carries_on(hosts: TwoHosts, tmp
         downs = [t for t, s, up in health if s == "perception" and not up and t >= t_down]
         assert downs, f"the console never saw perception go down: {health}"
         ups = [t for t, s, up in health if s == "perception" and up and t > downs[0]]
-        assert ups and ups[0] >= t_up, f"perception did not come back after the link: {health}"
+        assert ups and ups[0] >= t_up, (f"perception did not come back after the link: {health}; down at {t_down:.3f}, "
+                                        f"up at {t_up:.3f}; states {[(round(t, 3), m.state, m.detail) for t, m in states]}")
         # (the orchestrator's own token goes when it exits at the end, with status 0)
         assert all(not (t >= t_down and s not in ("perception", "orchestrator") and not up) for t, s, up in health), \
             f"a robot-side service went down: {health}"
@@ -233,7 +234,12 @@ def test_link_down_mid_harvest_holds_the_arm_and_carries_on(hosts: TwoHosts, tmp
         assert summary["final_state"] == "DONE", summary
         atts = _check_records_against_the_twin(tmp_path, after)
         before_wait = [m for t, m in states if t < t_wait]
-        if before_wait and before_wait[-1].apple_id is not None:  # a try was in flight: it is recorded
+        if before_wait and before_wait[-1].apple_id is not None and before_wait[-1].state == "PLACE":
+            # placing needs no perception: that try went on and is recorded as it ended (checked above
+            # against the twin's box), and only then did the machine wait
+            rec = next((a for a in atts if a["attempt_id"] == before_wait[-1].attempts), None)
+            assert rec is not None and rec["outcome"] in ("placed", "place_failed"), (before_wait[-1], rec)
+        elif before_wait and before_wait[-1].apple_id is not None:  # a try was in flight: it is recorded
             aborted = [a for a in atts if a["outcome"] == "aborted" and "perception" in a["message"]]
             assert aborted, f"the interrupted try is not recorded: {[(a['outcome'], a['message']) for a in atts]}"
     finally:

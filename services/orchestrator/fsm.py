@@ -7,7 +7,8 @@ query and feeds the result back as an :class:`Event`.
 
 States: the thesis's seven (SETUP, HOME, INIT, GET_APPLE_POSE, PLAN_AND_EXECUTE, GRASP, PLACE),
 the failure states RECOVER (open the gripper, get out, go home), WAIT_SERVICES (a required
-service vanished: nothing moves until it is back, then everything is re-perceived) and FAILED
+service vanished: nothing moves until it is back, then everything is re-perceived; a service that
+PLACE does not need, lost while placing, is waited for once the place ends) and FAILED
 (a step failed more than ``max_step_retries`` times), and IDLE, PAUSED, DONE and STOPPED.
 
 Every command that expects an answer carries a command id ``cid``; a result event is accepted
@@ -59,6 +60,9 @@ class Phase(enum.Enum):
 
 
 TERMINAL: frozenset[Phase] = frozenset({Phase.DONE, Phase.FAILED, Phase.STOPPED})
+# what PLACE needs (a plan to the fixed box, the arm and its gripper): with the apple in the hand,
+# losing any other service (perception) does not stop the place; it is waited for once the place ends
+PLACE_NEEDS: frozenset[str] = frozenset({"planner", "arm"})
 THESIS_STATES: tuple[Phase, ...] = (Phase.SETUP, Phase.HOME, Phase.INIT, Phase.GET_APPLE_POSE,
                                     Phase.PLAN_AND_EXECUTE, Phase.GRASP, Phase.PLACE)
 PERCEIVE_POLICIES = ("batch", "every_pick")
@@ -154,6 +158,7 @@ class Machine:
     fresh_scene: bool = False  # no try was selected since the last scene update
     t_fetch_s: float = 0.0  # when GET_APPLE_POSE started fetching
     recover_retreat: bool = False
+    deferred_loss: str = ""  # a service lost during PLACE that PLACE does not need: waited for once it ends
     view: int = 0  # the observation pose HOME goes to
     surveyed: bool = False  # the survey of every view is done (or not asked for)
 
@@ -446,7 +451,7 @@ def enter(m: Machine, phase: Phase, t_s: float = 0.0) -> Step:
     if phase == Phase.INIT:
         if m.scene_updates >= m.config.max_scene_updates:
             return _halt(m, Phase.DONE, f"stopped after {m.scene_updates} scene updates (max_scene_updates)"), []
-        m = replace(m, queue=(), scene_updates=m.scene_updates + 1)
+        m = replace(m, queue=())
         return _issue(m, Phase.INIT, "update", UpdateScene)
     if phase == Phase.GET_APPLE_POSE:
         m = replace(m, t_fetch_s=t_s, fresh_scene=True)
@@ -544,14 +549,13 @@ def _global(m: Machine, e: Event) -> Step | None:
     if isinstance(e, ServiceLost):
         if m.phase == Phase.IDLE:
             return replace(m, detail=f"waiting for {e.service}"), []
-        m2, rec = _record(m, "aborted", e.t_s, f"service {e.service} lost")
-        # only the SETUP -> HOME -> INIT path is trusted after an outage: no stale decision moves the arm
-        m2 = replace(_halt(m2, Phase.WAIT_SERVICES, f"service {e.service} lost"), resume=Phase.SETUP, queue=())
-        return m2, ([rec] if rec else []) + [StopArm(f"service {e.service} lost")]
+        if m.phase == Phase.PLACE and e.service not in PLACE_NEEDS:
+            return replace(m, deferred_loss=e.service), []
+        return _wait_for_service(m, e.service, e.t_s)
     if isinstance(e, ServicesReady):
         if m.phase == Phase.WAIT_SERVICES:
             return enter(replace(m, detail="services back"), m.resume, e.t_s)
-        return m, []
+        return replace(m, deferred_loss=""), []  # a deferred loss that came back before the place ended
     if isinstance(e, Pause):
         if m.phase == Phase.IDLE:
             return m, []
@@ -571,6 +575,15 @@ def _global(m: Machine, e: Event) -> Step | None:
     return None
 
 
+def _wait_for_service(m: Machine, service: str, t_s: float, cmds: tuple[Command, ...] = ()) -> Step:
+    """WAIT_SERVICES for ``service``: the try in progress (if any) ends as aborted, the arm stops."""
+    m2, rec = _record(m, "aborted", t_s, f"service {service} lost")
+    # only the SETUP -> HOME -> INIT path is trusted after an outage: no stale decision moves the arm
+    m2 = replace(_halt(m2, Phase.WAIT_SERVICES, f"service {service} lost"), resume=Phase.SETUP, queue=(),
+                 deferred_loss="")
+    return m2, [*cmds, *([rec] if rec else []), StopArm(f"service {service} lost")]
+
+
 def step(m: Machine, e: Event) -> Step:
     """The transition function. Returns the next machine and the commands to run, in order."""
     if m.phase in TERMINAL:
@@ -579,7 +592,17 @@ def step(m: Machine, e: Event) -> Step:
     if handled is not None:
         return handled
     assert isinstance(e, Result)  # every non-global event is a Result with the awaited cid
-    m = replace(m, pending=0)
+    m2, cmds = _on_result(replace(m, pending=0), e)
+    if m2.deferred_loss and m2.phase != Phase.PLACE and m2.phase not in TERMINAL:
+        # the place failed (recorded; a placed apple is handled where it is recorded): now wait for the
+        # service lost during it; the next phase's command is not run
+        records = tuple(c for c in cmds if isinstance(c, RecordAttempt))
+        return _wait_for_service(m2, m2.deferred_loss, e.t_s, records)
+    return m2, cmds
+
+
+def _on_result(m: Machine, e: Result) -> Step:
+    """The phase-specific transitions: ``e`` is the result of the command the machine waited for."""
     t = e.t_s
     key = (m.phase, m.sub)
 
@@ -594,7 +617,9 @@ def step(m: Machine, e: Event) -> Step:
     if key == (Phase.INIT, "update") and isinstance(e, SceneUpdated):
         if not e.ok:
             return _retry(m, t, e.message)
-        m = replace(m, scene_update_ms=e.update_ms)
+        # only an update that gave a scene counts against max_scene_updates: a failed one (perception
+        # unreachable for a moment) is bounded by max_step_retries instead
+        m = replace(m, scene_update_ms=e.update_ms, scene_updates=m.scene_updates + 1)
         if m.config.survey and not m.surveyed and m.config.n_views > 1:
             if m.view + 1 < m.config.n_views:  # survey: on to the next view, nothing picked yet
                 return enter(replace(m, view=m.view + 1, detail=f"survey: view {m.view + 1}"), Phase.HOME, t)
@@ -660,6 +685,8 @@ def step(m: Machine, e: Event) -> Step:
         m, rec = _record(m, "placed", t)
         m = replace(m, placed=m.placed + 1, step_retries=0)
         cmds: list[Command] = [rec] if rec else []
+        if m.deferred_loss:  # a service lost during the place: wait for it before anything else starts
+            return _wait_for_service(m, m.deferred_loss, t, tuple(cmds))
         if m.config.perceive == "batch":
             m = replace(m, phase=Phase.GET_APPLE_POSE, sub="select")
             m2, c2 = _select(m, t)

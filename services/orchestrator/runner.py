@@ -85,6 +85,10 @@ class Timeouts:
     planner_scene_s: float = 10.0  # for the planner to rebuild its scene from a scene update
     execute_factor: float = 1.5  # x trajectory duration (an arm in real time) ...
     execute_margin_s: float = 15.0  # ... plus this
+    # after a query fails in transport (nothing answered: most often a service going away), wait this
+    # long before the machine hears of it, so that the service's liveliness token, which goes at the
+    # same moment, reaches it first: it then waits for the service instead of spending its retries
+    transport_settle_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -326,7 +330,10 @@ class Runner:
                 return
             try:
                 ev = self._run(c)
-            except (TransportError, MessageError) as exc:
+            except TransportError as exc:
+                ev = self._failed(c, str(exc))
+                self._closing.wait(self.cfg.timeouts.transport_settle_s)
+            except MessageError as exc:
                 ev = self._failed(c, str(exc))
             self.events.put(ev)
 

@@ -276,7 +276,8 @@ def group_instances(
 def _components_as_instances(
     apple: np.ndarray, confidence: np.ndarray, params: GroupingParams
 ) -> tuple[np.ndarray, list[InstanceMask]]:
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(apple.astype(np.uint8), connectivity=8)
+    n, labels_cv, stats, _ = cv2.connectedComponentsWithStats(apple.astype(np.uint8), connectivity=8)
+    labels = np.asarray(labels_cv, np.int32)
     instance_map = np.full(apple.shape, -1, np.int32)
     instances: list[InstanceMask] = []
     area = stats[:, cv2.CC_STAT_AREA]

@@ -60,7 +60,8 @@ def iou_matrix(pred_labels: np.ndarray, n_pred: int, gt_labels: np.ndarray, n_gt
 
 def components(mask: np.ndarray, min_area_px: int = MIN_AREA_PX) -> tuple[np.ndarray, int]:
     """8-connected components of a bool mask as a label map (-1 none), small ones dropped."""
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    n, lab_cv, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    lab = np.asarray(lab_cv, np.int32)
     keep = np.zeros(n, bool)
     keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area_px
     new = np.full(n, -1, np.int32)
