@@ -384,11 +384,10 @@ def test_stop_in_every_state(phase, sub):
     assert step(m2, Start(t_s=100.0)) == (m2, [])
 
 
-@pytest.mark.parametrize("service", ["arm", "perception"])
-@pytest.mark.parametrize("phase,sub", ACTIVE)
+# perception lost during PLACE is deferred until the place ends: see the tests below
+@pytest.mark.parametrize("phase,sub,service", [(p, s, svc) for p, s in ACTIVE for svc in ("arm", "perception")
+                                               if not (p == Phase.PLACE and svc not in fsm.PLACE_NEEDS)])
 def test_lost_service_in_every_state_waits_then_restarts_from_setup(phase, sub, service):
-    if phase == Phase.PLACE and service not in fsm.PLACE_NEEDS:
-        pytest.skip("a loss that PLACE does not need is deferred: see the tests below")
     m = _drive_to(Machine(), phase, sub)
     pending = m.pending
     m2, cmds = step(m, ServiceLost(service=service, t_s=5.0))
