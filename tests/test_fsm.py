@@ -384,9 +384,9 @@ def test_stop_in_every_state(phase, sub):
     assert step(m2, Start(t_s=100.0)) == (m2, [])
 
 
-# perception lost during PLACE is deferred until the place ends: see the tests below
+# perception lost in GRASP or PLACE is deferred until the try ends: see the tests below
 @pytest.mark.parametrize("phase,sub,service", [(p, s, svc) for p, s in ACTIVE for svc in ("arm", "perception")
-                                               if not (p == Phase.PLACE and svc not in fsm.PLACE_NEEDS)])
+                                               if not (p in fsm.IN_HAND_PHASES and svc not in fsm.IN_HAND_NEEDS)])
 def test_lost_service_in_every_state_waits_then_restarts_from_setup(phase, sub, service):
     m = _drive_to(Machine(), phase, sub)
     pending = m.pending
@@ -413,23 +413,35 @@ def _answer_until(m: Machine, cmds: list[fsm.Command], w: World, done) -> tuple[
     return m, seen
 
 
-@pytest.mark.parametrize("sub", ["plan", "execute", "release"])
-def test_perception_lost_while_placing_lets_the_place_finish_then_waits(sub):
-    # the apple is in the hand and the box needs only the planner and the arm: the place goes on and
-    # is recorded as it happened, and only then does the machine wait for perception
-    m = _drive_to(Machine(), Phase.PLACE, sub)
+@pytest.mark.parametrize("phase,sub", [(Phase.GRASP, "close"), (Phase.GRASP, "retreat"), (Phase.PLACE, "plan"),
+                                       (Phase.PLACE, "execute"), (Phase.PLACE, "release")])
+def test_perception_lost_with_the_apple_in_hand_lets_the_try_finish_then_waits(phase, sub):
+    # from the gripper's close on, the try needs only the planner and the arm: it goes on to the box
+    # and is recorded as it happened, and only then does the machine wait for perception
+    m = _drive_to(Machine(), phase, sub)
     m2, cmds = step(m, ServiceLost(service="perception", t_s=5.0))
-    assert (m2.phase, m2.sub, m2.pending) == (Phase.PLACE, sub, m.pending) and cmds == []
+    assert (m2.phase, m2.sub, m2.pending) == (phase, sub, m.pending) and cmds == []
     w = World([apple(1), apple(2, x=0.2)])
-    first = {"plan": PlanBox(cid=m.pending), "execute": Execute(cid=m.pending, plan="box"),
-             "release": OpenGripper(cid=m.pending)}[sub]
-    m3, seen = _answer_until(m2, [first], w, lambda x: x.phase != Phase.PLACE)
+    w._target = m.current  # the scripted world's apple under the gripper
+    first = {"close": CloseGripper(m.pending, 0.07), "retreat": Execute(m.pending, "apple", "after_grasp"),
+             "plan": PlanBox(m.pending), "execute": Execute(m.pending, "box"),
+             "release": OpenGripper(m.pending)}[sub]
+    m3, seen = _answer_until(m2, [first], w, lambda x: x.phase not in fsm.IN_HAND_PHASES)
     recs = [c for c in seen if isinstance(c, RecordAttempt)]
     assert [r.outcome for r in recs] == ["placed"]
     assert m3.phase == Phase.WAIT_SERVICES and "perception" in m3.detail and isinstance(seen[-1], StopArm)
     assert not any(isinstance(c, PlanHome | PlanApple) for c in seen)  # the next phase's command was not issued
     m4, cmds = step(m3, ServicesReady(t_s=9.0))
     assert m4.phase == Phase.SETUP and isinstance(cmds[0], OpenGripper)
+
+
+def test_perception_lost_as_the_grasp_misses_waits_after_the_failed_try_is_recorded():
+    m = _drive_to(Machine(), Phase.GRASP, "close")
+    m, _ = step(m, ServiceLost(service="perception", t_s=5.0))
+    m, cmds = step(m, GripperDone(cid=m.pending, ok=True, object_detected=False, t_s=5.2))
+    assert [c.outcome for c in cmds if isinstance(c, RecordAttempt)] == ["grasp_failed"]
+    assert m.phase == Phase.WAIT_SERVICES and isinstance(cmds[-1], StopArm)
+    assert not any(isinstance(c, OpenGripper | Execute) for c in cmds)  # RECOVER's commands were not issued
 
 
 def test_perception_back_before_the_place_ends_carries_on():
@@ -452,8 +464,9 @@ def test_perception_lost_while_a_place_fails_waits_after_the_failed_try_is_recor
     assert not any(isinstance(c, OpenGripper) for c in cmds)  # RECOVER's first command was not issued
 
 
-def test_the_arm_lost_while_placing_stops_at_once():
-    m = _drive_to(Machine(), Phase.PLACE, "execute")
+@pytest.mark.parametrize("phase,sub", [(Phase.GRASP, "retreat"), (Phase.PLACE, "execute")])
+def test_the_arm_lost_with_the_apple_in_hand_stops_at_once(phase, sub):
+    m = _drive_to(Machine(), phase, sub)
     m2, cmds = step(m, ServiceLost(service="arm", t_s=5.0))
     assert m2.phase == Phase.WAIT_SERVICES and isinstance(cmds[-1], StopArm)
     assert [c.outcome for c in cmds if isinstance(c, RecordAttempt)] == ["aborted"]

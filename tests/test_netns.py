@@ -234,11 +234,12 @@ def test_link_down_mid_harvest_holds_the_arm_and_carries_on(hosts: TwoHosts, tmp
         assert summary["final_state"] == "DONE", summary
         atts = _check_records_against_the_twin(tmp_path, after)
         before_wait = [m for t, m in states if t < t_wait]
-        if before_wait and before_wait[-1].apple_id is not None and before_wait[-1].state == "PLACE":
-            # placing needs no perception: that try went on and is recorded as it ended (checked above
-            # against the twin's box), and only then did the machine wait
+        if before_wait and before_wait[-1].apple_id is not None and before_wait[-1].state in ("GRASP", "PLACE"):
+            # with the apple in the hand the try needs no perception: it went on and is recorded as it
+            # ended (checked above against the twin's box), and only then did the machine wait
             rec = next((a for a in atts if a["attempt_id"] == before_wait[-1].attempts), None)
-            assert rec is not None and rec["outcome"] in ("placed", "place_failed"), (before_wait[-1], rec)
+            assert rec is not None and rec["outcome"] in ("placed", "place_failed", "grasp_failed"), \
+                (before_wait[-1], rec)
         elif before_wait and before_wait[-1].apple_id is not None:  # a try was in flight: it is recorded
             aborted = [a for a in atts if a["outcome"] == "aborted" and "perception" in a["message"]]
             assert aborted, f"the interrupted try is not recorded: {[(a['outcome'], a['message']) for a in atts]}"

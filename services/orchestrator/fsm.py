@@ -8,7 +8,8 @@ query and feeds the result back as an :class:`Event`.
 States: the thesis's seven (SETUP, HOME, INIT, GET_APPLE_POSE, PLAN_AND_EXECUTE, GRASP, PLACE),
 the failure states RECOVER (open the gripper, get out, go home), WAIT_SERVICES (a required
 service vanished: nothing moves until it is back, then everything is re-perceived; a service that
-PLACE does not need, lost while placing, is waited for once the place ends) and FAILED
+GRASP and PLACE do not need, lost once the gripper closes on the apple, is waited for once that try
+ends, so the apple is placed rather than dropped) and FAILED
 (a step failed more than ``max_step_retries`` times), and IDLE, PAUSED, DONE and STOPPED.
 
 Every command that expects an answer carries a command id ``cid``; a result event is accepted
@@ -60,9 +61,12 @@ class Phase(enum.Enum):
 
 
 TERMINAL: frozenset[Phase] = frozenset({Phase.DONE, Phase.FAILED, Phase.STOPPED})
-# what PLACE needs (a plan to the fixed box, the arm and its gripper): with the apple in the hand,
-# losing any other service (perception) does not stop the place; it is waited for once the place ends
-PLACE_NEEDS: frozenset[str] = frozenset({"planner", "arm"})
+# From the gripper's close on, the apple is (being) held: GRASP (close, the planned retreat) and PLACE
+# (a plan to the fixed box, the arm, the gripper) need only the planner and the arm. Losing any other
+# service (perception) there does not stop the try, which would drop the apple: it is waited for once
+# the try ends.
+IN_HAND_PHASES: frozenset[Phase] = frozenset({Phase.GRASP, Phase.PLACE})
+IN_HAND_NEEDS: frozenset[str] = frozenset({"planner", "arm"})
 THESIS_STATES: tuple[Phase, ...] = (Phase.SETUP, Phase.HOME, Phase.INIT, Phase.GET_APPLE_POSE,
                                     Phase.PLAN_AND_EXECUTE, Phase.GRASP, Phase.PLACE)
 PERCEIVE_POLICIES = ("batch", "every_pick")
@@ -158,7 +162,7 @@ class Machine:
     fresh_scene: bool = False  # no try was selected since the last scene update
     t_fetch_s: float = 0.0  # when GET_APPLE_POSE started fetching
     recover_retreat: bool = False
-    deferred_loss: str = ""  # a service lost during PLACE that PLACE does not need: waited for once it ends
+    deferred_loss: str = ""  # a service lost in GRASP/PLACE that they do not need: waited for once the try ends
     view: int = 0  # the observation pose HOME goes to
     surveyed: bool = False  # the survey of every view is done (or not asked for)
 
@@ -549,13 +553,13 @@ def _global(m: Machine, e: Event) -> Step | None:
     if isinstance(e, ServiceLost):
         if m.phase == Phase.IDLE:
             return replace(m, detail=f"waiting for {e.service}"), []
-        if m.phase == Phase.PLACE and e.service not in PLACE_NEEDS:
+        if m.phase in IN_HAND_PHASES and e.service not in IN_HAND_NEEDS:
             return replace(m, deferred_loss=e.service), []
         return _wait_for_service(m, e.service, e.t_s)
     if isinstance(e, ServicesReady):
         if m.phase == Phase.WAIT_SERVICES:
             return enter(replace(m, detail="services back"), m.resume, e.t_s)
-        return replace(m, deferred_loss=""), []  # a deferred loss that came back before the place ended
+        return replace(m, deferred_loss=""), []  # a deferred loss that came back before the try ended
     if isinstance(e, Pause):
         if m.phase == Phase.IDLE:
             return m, []
@@ -593,8 +597,8 @@ def step(m: Machine, e: Event) -> Step:
         return handled
     assert isinstance(e, Result)  # every non-global event is a Result with the awaited cid
     m2, cmds = _on_result(replace(m, pending=0), e)
-    if m2.deferred_loss and m2.phase != Phase.PLACE and m2.phase not in TERMINAL:
-        # the place failed (recorded; a placed apple is handled where it is recorded): now wait for the
+    if m2.deferred_loss and m2.phase not in IN_HAND_PHASES and m2.phase not in TERMINAL:
+        # the try failed (recorded; a placed apple is handled where it is recorded): now wait for the
         # service lost during it; the next phase's command is not run
         records = tuple(c for c in cmds if isinstance(c, RecordAttempt))
         return _wait_for_service(m2, m2.deferred_loss, e.t_s, records)
@@ -685,7 +689,7 @@ def _on_result(m: Machine, e: Result) -> Step:
         m, rec = _record(m, "placed", t)
         m = replace(m, placed=m.placed + 1, step_retries=0)
         cmds: list[Command] = [rec] if rec else []
-        if m.deferred_loss:  # a service lost during the place: wait for it before anything else starts
+        if m.deferred_loss:  # a service lost during the try: wait for it before anything else starts
             return _wait_for_service(m, m.deferred_loss, t, tuple(cmds))
         if m.config.perceive == "batch":
             m = replace(m, phase=Phase.GET_APPLE_POSE, sub="select")
