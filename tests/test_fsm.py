@@ -353,15 +353,8 @@ def test_stage_timings_and_motion_time_from_event_times():
 
 def _drive_to(m: Machine, phase: Phase, sub: str) -> Machine:
     """Run the happy path until the machine is at ``phase``/``sub``."""
-    w = World([apple(1), apple(2, x=0.2)])
     m, cmds = step(m, Start(t_s=0.0))
-    pending = list(cmds)
-    while (m.phase, m.sub) != (phase, sub):
-        assert pending, f"never reached {phase}/{sub}"
-        ev = w.answer(pending.pop(0))
-        if ev is not None:
-            m, new = step(m, ev)
-            pending.extend(new)
+    m, _ = _answer_until(m, cmds, World([apple(1), apple(2, x=0.2)]), lambda x: (x.phase, x.sub) == (phase, sub))
     return m
 
 
@@ -402,14 +395,14 @@ def test_lost_service_in_every_state_waits_then_restarts_from_setup(phase, sub, 
 def _answer_until(m: Machine, cmds: list[fsm.Command], w: World, done) -> tuple[Machine, list[fsm.Command]]:
     """Answer the machine's commands from ``w`` until ``done(m)``; returns the machine and every command."""
     seen: list[fsm.Command] = list(cmds)
-    pending = [c for c in cmds if not isinstance(c, RecordAttempt)]
+    pending = list(cmds)
     while not done(m):
         assert pending, f"stuck in {m.phase}/{m.sub}"
-        ev = w.answer(pending.pop(0))
+        ev = w.answer(pending.pop(0))  # None for the commands with no answer (records, stops)
         if ev is not None:
             m, new = step(m, ev)
             seen.extend(new)
-            pending.extend(c for c in new if not isinstance(c, RecordAttempt | StopArm))
+            pending.extend(new)
     return m, seen
 
 

@@ -530,6 +530,8 @@ def _fail_try(m: Machine, outcome: str, t_s: float, message: str, *, recover: bo
         outcome = "skipped"
     m, rec = _record(m, outcome, t_s, message)
     cmds: list[Command] = [rec] if rec else []
+    if m.deferred_loss:  # a service lost during the try: wait for it before anything else starts
+        return _wait_for_service(m, m.deferred_loss, t_s, tuple(cmds))
     if recover:
         m = replace(m, recover_retreat=retreat, queue=())
         m2, c2 = _issue(replace(m, step_retries=0), Phase.RECOVER, "open", OpenGripper)
@@ -596,17 +598,7 @@ def step(m: Machine, e: Event) -> Step:
     if handled is not None:
         return handled
     assert isinstance(e, Result)  # every non-global event is a Result with the awaited cid
-    m2, cmds = _on_result(replace(m, pending=0), e)
-    if m2.deferred_loss and m2.phase not in IN_HAND_PHASES and m2.phase not in TERMINAL:
-        # the try failed (recorded; a placed apple is handled where it is recorded): now wait for the
-        # service lost during it; the next phase's command is not run
-        records = tuple(c for c in cmds if isinstance(c, RecordAttempt))
-        return _wait_for_service(m2, m2.deferred_loss, e.t_s, records)
-    return m2, cmds
-
-
-def _on_result(m: Machine, e: Result) -> Step:
-    """The phase-specific transitions: ``e`` is the result of the command the machine waited for."""
+    m = replace(m, pending=0)
     t = e.t_s
     key = (m.phase, m.sub)
 

@@ -330,11 +330,10 @@ class Runner:
                 return
             try:
                 ev = self._run(c)
-            except TransportError as exc:
+            except (TransportError, MessageError) as exc:
                 ev = self._failed(c, str(exc))
-                self._closing.wait(self.cfg.timeouts.transport_settle_s)
-            except MessageError as exc:
-                ev = self._failed(c, str(exc))
+                if isinstance(exc, TransportError):
+                    self._closing.wait(self.cfg.timeouts.transport_settle_s)
             self.events.put(ev)
 
     def _failed(self, c: fsm.Command, message: str) -> fsm.Event:
