@@ -203,18 +203,28 @@ def test_frame_from_z_axis_general_and_degenerate() -> None:
 
 
 def _frame_from_z_axis_numpy(z_axis: object, x_hint: object, parallel_tol: float = 1e-6) -> np.ndarray:
-    """frame_from_z_axis as it was written with numpy's vector calls (the reference of the scalar one)."""
+    """frame_from_z_axis as it was written with numpy's vector calls (the reference of the scalar one).
+
+    Dot products and norms are numpy's elementwise product and sum, not ``np.dot`` / ``np.linalg.norm``:
+    those go to the BLAS, whose kernel (chosen by CPU, or by ``OPENBLAS_CORETYPE``) rounds differently,
+    so the reference itself moved by 1-2 ulp from one environment to the next."""
+    def dot(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.sum(a * b))
+
+    def norm(a: np.ndarray) -> float:
+        return float(np.sqrt(dot(a, a)))
+
     z = np.asarray(z_axis, float)
-    z = z / np.linalg.norm(z)
+    z = z / norm(z)
     h = np.asarray(x_hint, float)
-    nh = float(np.linalg.norm(h))
-    x = h / nh - np.dot(h / nh, z) * z if nh > 1e-12 else np.zeros(3)
-    if np.linalg.norm(x) <= parallel_tol:
+    nh = norm(h)
+    x = h / nh - dot(h / nh, z) * z if nh > 1e-12 else np.zeros(3)
+    if norm(x) <= parallel_tol:
         for cand in np.eye(3):
-            if abs(float(np.dot(cand, z))) < 0.9:
-                x = cand - np.dot(cand, z) * z
+            if abs(dot(cand, z)) < 0.9:
+                x = cand - dot(cand, z) * z
                 break
-    x /= np.linalg.norm(x)
+    x /= norm(x)
     return np.column_stack([x, np.cross(z, x), z])
 
 
