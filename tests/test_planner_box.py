@@ -92,10 +92,17 @@ def test_box_move_steps_out_of_a_start_touching_an_apple(world):
     req = PlanRequest("b2", q_end, "box", apple_id=AID, timeout_s=30.0)
     p2 = Planner(ps2, cfg)
     assert p2.checker(AID, round(held.radius_m, 4), cluster_soft=True).in_collision(q_end)
-    no_escape = dataclasses.replace(cfg, escape_steps_m=())
+    no_escape = dataclasses.replace(cfg, escape_steps_m=(), brush_apples=False)
     with pytest.raises(PlanFailure) as ei:
         Planner(ps2, no_escape).solve(build_problem(req, ps2, no_escape))
     assert ei.value.error is PlanError.START_IN_COLLISION
+    # without the escape, the last resort (the apples near the held one soft) plans it from where it is
+    brush_only = dataclasses.replace(cfg, escape_steps_m=())
+    brushed = Planner(ps2, brush_only).solve(build_problem(req, ps2, brush_only))
+    assert brushed.info["brush"] == 1.0 and [s.label for s in brushed.segments] == ["to_box"]
+    np.testing.assert_allclose(brushed.segments[0].positions_rad[0], q_end)
+    assert _over_box(ps2, brushed.segments[-1].positions_rad[-1], held.radius_m)
+    assert _twin_hard(sc, brushed.segments) == []
     box = p2.solve(build_problem(req, ps2, p2.config))
     labels = [s.label for s in box.segments]
     assert labels == ["to_box_escape", "to_box"]

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 from pomona.services.planner.cartesian import straight_line
 from pomona.services.planner.core import Planner, PlannerConfig
-from pomona.services.planner.goals import IkSolver, IkTarget, approach_axes, pregrasp_target, solve_many
+from pomona.services.planner.goals import (
+    IkSolver,
+    IkTarget,
+    approach_axes,
+    pregrasp_target,
+    roll_variants,
+    solve_many,
+)
 from pomona.services.planner.scene import SHOULDER_CENTRE_BASE_M, SceneConfig, build_scene
 from pomona.sim.generate import START_JOINTS_RAD
 
@@ -119,7 +126,7 @@ def _plan(ps, aid: int, tight: bool):
     from pomona.common.messages import PlanRequest
     from pomona.services.planner.core import PlanFailure, build_problem
 
-    planner = Planner(ps, PlannerConfig(tight_pass=tight))
+    planner = Planner(ps, PlannerConfig(tight_pass=tight, brush_apples=False))  # (the tight pass alone)
     req = PlanRequest(f"1008-{aid}", np.array(START_JOINTS_RAD), "apple", apple_id=aid, timeout_s=5.0)
     try:
         return planner.solve(build_problem(req, ps, planner.config))
@@ -197,3 +204,111 @@ def test_the_line_tracker_refuses_bad_arguments(line_case):
                                  args["n_points"], 0.15, args["max_halvings"])
     with pytest.raises(IkError, match="seeds"):
         ik.solver.track_line(problem, np.full(6, np.nan), pre.position_base_m, grasp.position_base_m, 11, 0.15)
+
+
+def test_roll_variants_keep_the_tool_and_its_axis_and_turn_joint_6_only(line_case):
+    from pomona.common import robot_description as rd
+
+    ik, _, _, sols = line_case
+    out = roll_variants(sols, 8)
+    assert out
+    lo, hi = rd.lower_limits_rad()[5], rd.upper_limits_rad()[5]
+    robot = ik.solver.robot
+    for q in out:
+        src = [s for s in sols if np.abs(s[:5] - q[:5]).max() <= 0.05]
+        assert src, "a variant of no given branch"
+        s = src[0]
+        np.testing.assert_array_equal(q[:5], s[:5])
+        turn = (q[5] - s[5]) / (2 * np.pi / 8)
+        assert abs(turn - round(turn)) < 1e-9 and lo <= q[5] <= hi
+        T, Ts = robot.fk(q), robot.fk(s)
+        np.testing.assert_allclose(T[:3, 3], Ts[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(T[:3, 2], Ts[:3, 2], atol=1e-12)
+        assert all(np.abs(q - o).max() > 0.05 for o in sols)
+    for i, a in enumerate(out):
+        assert all(np.abs(a - b).max() > 0.05 for b in out[:i])
+    for bad in (1, 65):
+        with pytest.raises(ValueError, match="n_rolls"):
+            roll_variants(sols, bad)
+    assert roll_variants([], 8) == []
+
+
+def _roll_variants_reference(sols, n_rolls):
+    """roll_variants written plainly: every candidate against every solution and every kept one."""
+    from pomona.common import robot_description as rd
+
+    lo, hi = rd.lower_limits_rad()[5], rd.upper_limits_rad()[5]
+    branches = []
+    for q in sols:
+        if all(np.abs(q[:5] - b[:5]).max() > 0.05 for b in branches):
+            branches.append(q)
+    kept = []
+    step = 2.0 * np.pi / n_rolls
+    for b in branches:
+        for k in range(1, n_rolls):
+            for q6 in (b[5] + k * step, b[5] + k * step - 2 * np.pi):
+                qq = b.copy()
+                qq[5] = q6
+                if lo <= q6 <= hi and all(np.abs(qq - o).max() > 0.05 for o in (*sols, *kept)):
+                    kept.append(qq)
+    return kept
+
+
+@pytest.mark.parametrize("n_rolls", [2, 3, 8, 16])
+def test_roll_variants_equal_the_plain_loop(n_rolls):
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        base = rng.uniform(-2.5, 2.5, (int(rng.integers(1, 4)), 6))
+        # some solutions on one branch at other rolls, some within 0.05 rad of a variant, some near-duplicates
+        sols = [*base]
+        for b in base:
+            for _ in range(int(rng.integers(0, 4))):
+                q = b.copy()
+                q[:5] += rng.uniform(-0.06, 0.06, 5) * (rng.random() < 0.5)
+                q[5] = b[5] + rng.integers(-n_rolls, n_rolls) * 2 * np.pi / n_rolls + rng.uniform(-0.07, 0.07)
+                sols.append(q)
+        rng.shuffle(sols)
+        got, want = roll_variants(sols, n_rolls), _roll_variants_reference(sols, n_rolls)
+        assert len(got) == len(want)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_the_tight_pass_tries_more_rolls():
+    """Seed 1001, apple 13 (3.9 mm from a branch at the twin's best approach): every level and free roll
+    of its pre-grasps meets the branch; one of the 45-degree rolls of the tight pass passes it."""
+    from planner_scenes import oracle_scene
+    from pomona.common.messages import PlanRequest
+    from pomona.services.planner.core import PlanFailure, build_problem
+    from pomona.sim import judge
+    from pomona.sim.world import World
+
+    sc, _, _, ps = oracle_scene(1001)
+    req = PlanRequest("1001-13", np.array(START_JOINTS_RAD), "apple", apple_id=13, timeout_s=5.0)
+    no_rolls = PlannerConfig(tight_rolls=0, brush_apples=False)
+    with pytest.raises(PlanFailure) as ei:
+        Planner(ps, no_rolls).solve(build_problem(req, ps, no_rolls))
+    assert ei.value.error.value == "goal_in_collision"
+    cfg = PlannerConfig(brush_apples=False)
+    res = Planner(ps, cfg).solve(build_problem(req, ps, cfg))
+    assert res.info["tight_pass"] == 1.0
+    w = World(sc)
+    for seg in res.segments:
+        w.set_arm(seg.positions_rad[0])
+        assert not judge.execute(w, seg).hard_contacts
+
+
+@pytest.mark.parametrize("bad", [{"tight_rolls": 1}, {"tight_rolls": -2}, {"tight_random_seeds": -1}])
+def test_tight_pass_settings_are_checked(bad):
+    name = next(iter(bad))
+    with pytest.raises(ValueError, match=name):
+        PlannerConfig(**bad)
+
+
+def test_cross3_is_numpy_cross_to_the_bit():
+    from pomona.services.planner.goals import cross3
+
+    rng = np.random.default_rng(3)
+    for _ in range(2000):
+        a, b = rng.normal(size=3) * 10.0 ** rng.integers(-6, 6), rng.normal(size=3)
+        np.testing.assert_array_equal(cross3(a, b), np.cross(a, b))

@@ -9,6 +9,12 @@ edge is taken before any OMPL call. The box drop is any point over the box openi
 ``box_max_tilt_deg`` from straight down. A box (or joints/pose) move names the held apple, or the planner
 infers it (``infer_held_apple``); a start that collides only with apples or within the padding is left
 along a short, relaxed-checked and validated edge (``_escape``) instead of refused.
+
+Apples other than the target are hard spheres, except its cluster mates (``cluster_gap_m``). Only when a
+request finds nothing that way (an apple: after the tight pass) is it searched once more with the apples
+within ``brush_gap_m`` of the target (or the held apple) soft too (``brush_apples``, the last resort:
+the twin counts apple contact as soft, and a real gripper brushes the fruit around the one it picks);
+the plan's info has ``brush`` then.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ from pomona.services.planner.goals import (
     level_rolls,
     out_of_reach,
     pregrasp_target,
+    roll_variants,
     solve_many,
 )
 from pomona.services.planner.ompl_planner import PlanningFailed, plan_joint_path
@@ -41,6 +48,8 @@ from pomona.services.planner.scene import SHOULDER_CENTRE_BASE_M, PlanningScene,
 from pomona.services.planner.soft_cost import leaf_cost, leaf_costs, line_leaf_voxels
 from pomona.services.planner.validator import TrajectoryValidator
 
+# the failures that the last resort with the other apples soft (PlannerConfig.brush_apples) may undo
+BRUSH_RETRIED = (PlanError.START_IN_COLLISION, PlanError.GOAL_IN_COLLISION, PlanError.NO_PATH)
 LOWER_J1, UPPER_J1 = float(rd.lower_limits_rad()[0]), float(rd.upper_limits_rad()[0])
 
 
@@ -89,11 +98,31 @@ class PlannerConfig:
     tight_pass: bool = True
     line_voxel_m: float | None = 0.005
     line_max_halvings: int = 3
+    # and in the tight pass: each pre-grasp branch also at this many rolls (joint_6 turned; 0: only its own),
+    # and this many fresh random IK seeds per tilted axis instead of 3 (a few can miss a whole family of
+    # solutions, e.g. the other side of the shoulder: seed 1002, apple 30)
+    tight_rolls: int = 8
+    tight_random_seeds: int = 12
     escape_steps_m: tuple[float, ...] = (0.02, 0.04, 0.07, 0.10)
+    # the last resort, after the tight pass (or, for the other moves, the usual search) found nothing: the
+    # apples whose surface is within brush_gap_m of the target's (or the held one's) soft too, as the twin
+    # counts every apple (an apple touched is not a collision; branches, wires, poles are): an apple that
+    # the wrist or the fingers can reach only by brushing its neighbours is picked, and the move to the box
+    # from among them is planned; the apples farther away stay hard, so the arm does not sweep through the
+    # canopy. The plan's info says so (``brush``); with brush_apples off such requests are refused
+    brush_apples: bool = True
+    brush_gap_m: float = 0.25  # about tool_frame (at the apple centre) back to joint_5: the fingers, gripper, upper wrist
 
     def __post_init__(self) -> None:
         if self.timing not in ("optimal", "trapezoid"):
             raise ValueError(f"timing: expected 'optimal' or 'trapezoid', got {self.timing!r}")
+        if not (isinstance(self.tight_rolls, int) and (self.tight_rolls == 0 or 2 <= self.tight_rolls <= 64)):
+            raise ValueError(f"tight_rolls: expected 0 or an int in [2, 64], got {self.tight_rolls!r}")
+        if not (isinstance(self.tight_random_seeds, int) and self.tight_random_seeds >= 0):
+            raise ValueError(f"tight_random_seeds: expected an int >= 0, got {self.tight_random_seeds!r}")
+        if not (np.isfinite(self.brush_gap_m) and self.brush_gap_m >= self.cluster_gap_m):
+            raise ValueError(f"brush_gap_m: expected a gap (m) of at least cluster_gap_m = {self.cluster_gap_m}, "
+                             f"got {self.brush_gap_m!r}")
         if self.topp_engine not in timing.ENGINES:
             raise ValueError(f"topp_engine: expected one of {timing.ENGINES}, got {self.topp_engine!r}")
 
@@ -145,7 +174,7 @@ class Planner:
         self.scene = scene
         self.config = config or PlannerConfig()
         self.ik = IkSolver()
-        self._checkers: dict[tuple[int | None, float, bool, float | None, float | None], CollisionChecker] = {}
+        self._checkers: dict[tuple[int | None, float, bool, bool, float | None, float | None], CollisionChecker] = {}
         self._validators: dict[tuple[int | None, float, tuple[int, ...]], TrajectoryValidator] = {}
         self._relaxed: dict[tuple[int | None, float], CollisionChecker] = {}
 
@@ -164,27 +193,38 @@ class Planner:
             self.validator(None).validate(timing.time_linear(np.stack([home, home + 0.01]), 1.0, "warm_up"))
         return time.perf_counter() - t0
 
-    def cluster_mates(self, apple_id: int) -> tuple[int, ...]:
-        """Apples whose surface is within ``cluster_gap_m`` of this one's (touching clusters)."""
+    def cluster_mates(self, apple_id: int, gap_m: float | None = None) -> tuple[int, ...]:
+        """Apples whose surface is within ``gap_m`` (default ``cluster_gap_m``) of this one's."""
         a = self.scene.apples[apple_id]
+        gap = self.config.cluster_gap_m if gap_m is None else gap_m
         return tuple(sorted(
             b.apple_id for b in self.scene.apples.values() if b.apple_id != apple_id
-            and np.linalg.norm(b.centre_base_m - a.centre_base_m) - a.radius_m - b.radius_m < self.config.cluster_gap_m))
+            and np.linalg.norm(b.centre_base_m - a.centre_base_m) - a.radius_m - b.radius_m < gap))
 
     def checker(self, target: int | None, held_r: float = 0.0, cluster_soft: bool = False,
-                pad_m: float | None = None, voxel_m: float | None = None) -> CollisionChecker:
-        """The checker leaving out ``target`` (and, with ``cluster_soft``, the apples touching it); with
-        ``pad_m``, that padding (and a validator margin of a third of it) instead of the configured one;
-        with ``voxel_m``, hard voxels of that size instead of the scene's."""
-        key = (target, held_r, cluster_soft, pad_m, voxel_m)
+                pad_m: float | None = None, voxel_m: float | None = None, brush: bool = False) -> CollisionChecker:
+        """The checker leaving out ``target`` (and, with ``cluster_soft``, the apples touching it; with
+        ``brush``, every other apple: see ``PlannerConfig.brush_apples``); with ``pad_m``, that padding
+        (and a validator margin of a third of it) instead of the configured one; with ``voxel_m``, hard
+        voxels of that size instead of the scene's."""
+        key = (target, held_r, cluster_soft and not brush, brush, pad_m, voxel_m)
         if key not in self._checkers:
             cfg = self._checker_config(held_r, pad_m, voxel_m)
             if pad_m is not None and voxel_m is None:  # same obstacles as the configured padding's: share them
-                self._checkers[key] = self.checker(target, held_r, cluster_soft).with_config(cfg)
+                self._checkers[key] = self.checker(target, held_r, cluster_soft, brush=brush).with_config(cfg)
             else:
-                soft = self.cluster_mates(target) if (cluster_soft and target is not None) else ()
-                self._checkers[key] = CollisionChecker(self.scene, target, cfg, soft)
+                self._checkers[key] = CollisionChecker(self.scene, target, cfg,
+                                                       self.soft_apples(target, cluster_soft, brush))
         return self._checkers[key]
+
+    def soft_apples(self, target: int | None, cluster_soft: bool, brush: bool) -> tuple[int, ...]:
+        """The apples left out of the hard obstacles besides ``target``: with ``brush``, those within
+        ``brush_gap_m`` of it; with ``cluster_soft``, its cluster mates (``cluster_gap_m``); else none."""
+        if target is None:
+            return ()
+        if brush:
+            return self.cluster_mates(target, self.config.brush_gap_m)
+        return self.cluster_mates(target) if cluster_soft else ()
 
     def validator(self, target: int | None, held_r: float = 0.0, soft: tuple[int, ...] = ()) -> TrajectoryValidator:
         key = (target, held_r, soft)
@@ -432,7 +472,42 @@ class Planner:
             apple = self.scene.apples[target]
             if out_of_reach(IkTarget(apple.centre_base_m, apple.approach_base)):
                 raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id} is out of reach", problem)
-        chk = self.checker(target, held, cluster_soft=target is not None)
+        try:
+            paths = self._paths(problem, q0, target, held, label, info, deadline, brush=False)
+        except PlanFailure as exc:
+            if not (cfg.brush_apples and exc.error in BRUSH_RETRIED
+                    and self.soft_apples(target, True, True) != self.soft_apples(target, target is not None, False)):
+                raise
+            info["brush"] = 1.0
+            paths = self._paths(problem, q0, target, held, label, info, deadline, brush=True)
+        tm["plan"] = (time.perf_counter() - t0) * 1e3
+        t1 = time.perf_counter()
+        segs: list[JointTrajectory] = []
+        for k, (name, c, p) in enumerate(paths):
+            back = self._reuse_reversed(c, p, name, paths[k - 1][2], segs[-1]) if k else None
+            segs.append(back if back is not None else self._time(c, p, name, problem, info))
+        tm["timing"] = (time.perf_counter() - t1) * 1e3
+        if cfg.validate:
+            t2 = time.perf_counter()
+            for (name, c, _), seg in zip(paths, segs, strict=True):
+                v = self.validator(c.target_apple_id, c.config.attached_radius_m, c.soft_apple_ids)
+                r = v.validate(seg)
+                info["validator_samples"] = info.get("validator_samples", 0) + r.n_samples
+                if not r.ok:
+                    raise PlanFailure(PlanError.VALIDATION_FAILED,
+                                      f"{name}: independent check hit {r.hit} at t={r.first_hit_time_s:.3f} s", problem)
+            tm["validate"] = (time.perf_counter() - t2) * 1e3
+        info["leaf_cost"] = float(sum(leaf_cost(self.scene, s.positions_rad) for s in segs))
+        tm["total"] = (time.perf_counter() - t0) * 1e3
+        return PlanResult(segs, tm, info)
+
+    def _paths(self, problem: PlanProblem, q0: np.ndarray, target: int | None, held: float, label: str,
+               info: dict[str, float], deadline: float, brush: bool
+               ) -> list[tuple[str, CollisionChecker, np.ndarray]]:
+        """The named paths of a request, each with the checker that passed it (untimed); with ``brush``,
+        every apple but ``target`` is soft (``PlannerConfig.brush_apples``)."""
+        req, cfg = problem.request, problem.config
+        chk = self.checker(target, held, cluster_soft=target is not None, brush=brush)
         prefix: list[tuple[str, CollisionChecker, np.ndarray]] = []
         if chk.in_collision(q0):
             esc = self._escape(q0, target, held, chk, info) if req.target_kind != "apple" else None
@@ -486,37 +561,19 @@ class Planner:
                 assert last is not None
                 raise last
         else:
-            paths = self._apple_paths(problem, chk, q0, seeds, info, deadline)
-        paths = prefix + paths
-        tm["plan"] = (time.perf_counter() - t0) * 1e3
-        t1 = time.perf_counter()
-        segs: list[JointTrajectory] = []
-        for k, (name, c, p) in enumerate(paths):
-            back = self._reuse_reversed(c, p, name, paths[k - 1][2], segs[-1]) if k else None
-            segs.append(back if back is not None else self._time(c, p, name, problem, info))
-        tm["timing"] = (time.perf_counter() - t1) * 1e3
-        if cfg.validate:
-            t2 = time.perf_counter()
-            for (name, c, _), seg in zip(paths, segs, strict=True):
-                v = self.validator(c.target_apple_id, c.config.attached_radius_m, c.soft_apple_ids)
-                r = v.validate(seg)
-                info["validator_samples"] = info.get("validator_samples", 0) + r.n_samples
-                if not r.ok:
-                    raise PlanFailure(PlanError.VALIDATION_FAILED,
-                                      f"{name}: independent check hit {r.hit} at t={r.first_hit_time_s:.3f} s", problem)
-            tm["validate"] = (time.perf_counter() - t2) * 1e3
-        info["leaf_cost"] = float(sum(leaf_cost(self.scene, s.positions_rad) for s in segs))
-        tm["total"] = (time.perf_counter() - t0) * 1e3
-        return PlanResult(segs, tm, info)
+            paths = self._apple_paths(problem, chk, q0, seeds, info, deadline, brush)
+        return prefix + paths
 
     def _apple_paths(self, problem: PlanProblem, chk: CollisionChecker, q0: np.ndarray, seeds: list[np.ndarray],
-                     info: dict[str, float], deadline: float) -> list[tuple[str, CollisionChecker, np.ndarray]]:
+                     info: dict[str, float], deadline: float, brush: bool = False
+                     ) -> list[tuple[str, CollisionChecker, np.ndarray]]:
         """To the pre-grasp, the approach line and the retreat. The search runs first as it always has;
         only if it finds nothing (every candidate collides, or no IK) does it run again with the tight
         settings (``tight_pass``): approach lines tracked in finer steps near the edge of the workspace,
         their dense re-check on ``line_voxel_m`` voxels, and the last-resort approach axes. So an apple
         that can be planned with the usual room keeps that plan; only an apple that cannot gets a
-        tighter one. The tight pass has only what is left of the request's timeout."""
+        tighter one. The tight pass has only what is left of the request's timeout. With ``brush`` (the last
+        resort, ``PlannerConfig.brush_apples``: ``chk`` has every other apple soft) only the tight pass runs."""
         cfg, req = problem.config, problem.request
         apple = self.scene.apples[req.apple_id]  # (one out of reach was refused by ``solve``)
         pts = self.scene.hard_points_base_m
@@ -524,22 +581,24 @@ class Planner:
         if inside >= cfg.embedded_min_points:  # hard points in the apple's core: it is stuck in a branch or pole
             raise PlanFailure(PlanError.GOAL_IN_COLLISION,
                               f"apple {apple.apple_id} overlaps a hard obstacle ({inside} hard points inside it)", problem)
-        try:
-            return self._apple_search(problem, chk, q0, seeds, info, deadline, tight=False)
-        except PlanFailure as exc:
-            if not cfg.tight_pass or exc.error not in (PlanError.GOAL_IN_COLLISION, PlanError.NO_IK):
-                raise
-        info["tight_pass"] = 1.0
-        return self._apple_search(problem, chk, q0, seeds, info, deadline, tight=True)
+        if not brush:
+            try:
+                return self._apple_search(problem, chk, q0, seeds, info, deadline, tight=False)
+            except PlanFailure as exc:
+                if not cfg.tight_pass or exc.error not in (PlanError.GOAL_IN_COLLISION, PlanError.NO_IK):
+                    raise
+            info["tight_pass"] = 1.0
+        return self._apple_search(problem, chk, q0, seeds, info, deadline, tight=cfg.tight_pass, brush=brush)
 
     def _apple_search(self, problem: PlanProblem, chk: CollisionChecker, q0: np.ndarray, seeds: list[np.ndarray],
-                      info: dict[str, float], deadline: float, tight: bool
+                      info: dict[str, float], deadline: float, tight: bool, brush: bool = False
                       ) -> list[tuple[str, CollisionChecker, np.ndarray]]:
-        """One search over approach axes and pre-grasps (see ``_apple_paths``); ``tight`` for the second."""
+        """One search over approach axes and pre-grasps (see ``_apple_paths``); ``tight`` for the second,
+        ``brush`` for the last resort (every other apple soft, as in ``chk``)."""
         cfg, req = problem.config, problem.request
         apple = self.scene.apples[req.apple_id]
         line_chk = chk  # the apples near the target are soft for this whole harvest (see cluster_gap_m)
-        held_chk = self.checker(apple.apple_id, round(apple.radius_m, 4), cluster_soft=True)
+        held_chk = self.checker(apple.apple_id, round(apple.radius_m, 4), cluster_soft=True, brush=brush)
         # the short approach and retreat lines, where the padded check says no: again with the padding cut
         # to line_pad_m (denser samples), and in the tight pass on voxels of line_voxel_m (the validator
         # still checks them unpadded against the raw points); built only when first needed (a new octree
@@ -547,11 +606,12 @@ class Planner:
         voxel_m = cfg.line_voxel_m if tight else None
 
         def line_fine() -> CollisionChecker:
-            return self.checker(apple.apple_id, 0.0, cluster_soft=True, pad_m=cfg.line_pad_m, voxel_m=voxel_m)
+            return self.checker(apple.apple_id, 0.0, cluster_soft=True, pad_m=cfg.line_pad_m, voxel_m=voxel_m,
+                                brush=brush)
 
         def held_fine() -> CollisionChecker:
             return self.checker(apple.apple_id, round(apple.radius_m, 4), cluster_soft=True, pad_m=cfg.line_pad_m,
-                                voxel_m=voxel_m)
+                                voxel_m=voxel_m, brush=brush)
 
         n_ik = n_coll = 0
         last: PlanFailure | None = None
@@ -572,8 +632,8 @@ class Planner:
         for k, axis in enumerate([axes[0], *extra, *ring1, *ring2, *ring3]):
             if k == 9 + len(extra) and n_ik == 0:
                 break  # nothing within the first ring of tilts: give up early
-            if k > 0:  # tilted axes: start from what converged before, plus a few fresh seeds
-                seeds = [*found[-4:], q0, *default_seeds(q0, rng, 3)[1:]]
+            if k > 0:  # tilted axes: start from what converged before, plus a few fresh seeds (more in the tight pass)
+                seeds = [*found[-4:], q0, *default_seeds(q0, rng, cfg.tight_random_seeds if tight else 3)[1:]]
             if time.perf_counter() > deadline:
                 raise PlanFailure(PlanError.TIMEOUT, f"apple {apple.apple_id}: out of time choosing an approach",
                                   problem)
@@ -584,9 +644,11 @@ class Planner:
             any_roll = solve_many(self.ik, pre, seeds)
             level = level_rolls(self.ik, pre, any_roll, q0, req.speed_scale)  # fingers closing level first
             free_roll = [q for q in any_roll if all(np.abs(q - o).max() > 0.05 for o in level)]
+            found += level + free_roll  # (the next axes' seeds: the IK's solutions, not the rolls below)
+            if tight and cfg.tight_rolls:  # more rolls of each branch, counted as free rolls
+                free_roll += roll_variants(level + free_roll, cfg.tight_rolls)
             sols = level + free_roll
             n_ik += len(sols)
-            found += sols
             # fastest pre-grasp first (the direct move's time under the velocity and acceleration limits; a free
             # roll counts extra), lazily checked
             if sols:  # (sols = level + free_roll: the first len(level) are the level ones)

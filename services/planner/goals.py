@@ -106,6 +106,12 @@ def solve_horizontal_closing(solver: IkSolver, target: IkTarget, seeds: list[np.
     return out
 
 
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of two 3-vectors, with the same products and differences (so the same bits), without
+    its general-shape overhead (about 20 us a call, in a loop over every IK solution)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def level_rolls(solver: IkSolver, target: IkTarget, sols: list[np.ndarray], q_from: np.ndarray,
                 speed_scale: float, max_per_side: int = 2) -> list[np.ndarray]:
     """The fingers closing horizontally (tool x level, both signs, as :func:`solve_horizontal_closing`),
@@ -123,12 +129,12 @@ def level_rolls(solver: IkSolver, target: IkTarget, sols: list[np.ndarray], q_fr
         return []
     z, h = zh
     robot = solver.solver.robot
+    xs = [robot.fk(q)[:3, 0] for q in sols]  # tool x of each solution (both sides use it)
     out: list[np.ndarray] = []
     for side in (h, -h):
         cands: list[np.ndarray] = []
-        for q in sols:
-            x = robot.fk(q)[:3, 0]
-            turn = float(np.arctan2(np.cross(x, side) @ z, x @ side))
+        for q, x in zip(sols, xs, strict=True):
+            turn = float(np.arctan2(cross3(x, side) @ z, x @ side))
             for q6 in (q[5] + turn, q[5] + turn - 2 * np.pi, q[5] + turn + 2 * np.pi):
                 if LOWER[5] <= q6 <= UPPER[5]:
                     qq = q.copy()
@@ -139,6 +145,38 @@ def level_rolls(solver: IkSolver, target: IkTarget, sols: list[np.ndarray], q_fr
             order = np.argsort(timing.edge_durations_s(q_from, np.stack(cands), speed_scale), kind="stable")
             out += [cands[i] for i in order[:max_per_side]]
     return out
+
+
+def roll_variants(sols: list[np.ndarray], n_rolls: int) -> list[np.ndarray]:
+    """More rolls of the approach-mode solutions ``sols``: for each distinct arm branch (joints 1-5 more than
+    0.05 rad apart), joint_6 turned by multiples of 2 pi / ``n_rolls`` within its limit (the same tool
+    position and approach axis, see :func:`level_rolls`), leaving out those within 0.05 rad of one in
+    ``sols`` or already kept. The planner's tight pass tries them when every level and free roll collides:
+    a finger that meets a twig at one roll may pass it at another."""
+    if not (isinstance(n_rolls, int) and 2 <= n_rolls <= 64):
+        raise ValueError(f"n_rolls: expected an int in [2, 64], got {n_rolls!r}")
+    if not sols:
+        return []
+    S = np.stack(sols)
+    arm = S[:, :5]
+    branches: list[int] = []
+    for i in range(len(S)):
+        if not branches or np.abs(arm[branches] - arm[i]).max(axis=1).min() > 0.05:
+            branches.append(i)
+    kept: list[np.ndarray] = []
+    step = 2.0 * np.pi / n_rolls
+    for i in branches:
+        b = S[i]
+        # only solutions within 0.05 rad of this branch's joints 1-5 can be within 0.05 rad of a variant
+        # (the other branches' variants are more than 0.05 apart there, and one branch's own differ by a step)
+        near_q6 = S[np.abs(arm - b[:5]).max(axis=1) <= 0.05, 5]
+        for k in range(1, n_rolls):
+            for q6 in (b[5] + k * step, b[5] + k * step - 2 * np.pi):
+                if LOWER[5] <= q6 <= UPPER[5] and np.abs(near_q6 - q6).min() > 0.05:
+                    qq = b.copy()
+                    qq[5] = q6
+                    kept.append(qq)
+    return kept
 
 
 def approach_axes(axis: np.ndarray, cone_deg: float, steps: int = 2) -> list[np.ndarray]:
