@@ -204,7 +204,7 @@ class Planner:
     def checker(self, target: int | None, held_r: float = 0.0, cluster_soft: bool = False,
                 pad_m: float | None = None, voxel_m: float | None = None, brush: bool = False) -> CollisionChecker:
         """The checker leaving out ``target`` (and, with ``cluster_soft``, the apples touching it; with
-        ``brush``, every other apple: see ``PlannerConfig.brush_apples``); with ``pad_m``, that padding
+        ``brush``, the apples within ``brush_gap_m`` of it: see ``soft_apples``); with ``pad_m``, that padding
         (and a validator margin of a third of it) instead of the configured one; with ``voxel_m``, hard
         voxels of that size instead of the scene's."""
         key = (target, held_r, cluster_soft and not brush, brush, pad_m, voxel_m)

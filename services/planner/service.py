@@ -229,10 +229,14 @@ class PlannerService:
             except ValueError as exc:  # e.g. a malformed pose quaternion
                 return PlanReply(req.request_id, False, PlanError.INVALID_REQUEST, str(exc),
                                  planning_time_ms=(time.perf_counter() - t0) * 1e3)
+        brushed = (f"; last resort: the apples within {self.planner_config.brush_gap_m * 100:.0f} cm soft"
+                   if res.info.get("brush") else "")
         if req.target_kind == "apple":
-            log.info("plan %s: apple %s, %.2f s of motion, leaf cost %d on the approach line, %d in all",
+            log.info("plan %s: apple %s, %.2f s of motion, leaf cost %d on the approach line, %d in all%s",
                      req.request_id, req.apple_id, sum(s.duration_s for s in res.segments),
-                     int(res.info.get("leaf_cost_approach", 0)), int(res.info.get("leaf_cost", 0)))
+                     int(res.info.get("leaf_cost_approach", 0)), int(res.info.get("leaf_cost", 0)), brushed)
+        elif brushed:
+            log.info("plan %s (%s)%s", req.request_id, req.target_kind, brushed)
         for seg in res.segments:
             self._traj_pub.put(seg)
         return PlanReply(req.request_id, True, PlanError.NONE, "", res.segments,
