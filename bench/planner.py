@@ -7,7 +7,7 @@ true geometry (every branch, trunk, pole and wire surface, leaves, apples; no oc
 is the true apples with a horizontal approach axis from the base towards each apple. For every apple
 one harvest query (start pose -> pre-grasp, approach, retreat) and one box query (retreat end -> box,
 holding the apple) are planned, by the planner (RRT-Connect, direct edge first, shortcutting, optimal
-timing) and by the thesis-like baseline (RRT-Connect, no shortcutting, trapezoidal timing at 0.8).
+timing) and by the thesis-like baseline (RRT-Connect with OMPL's default range, no shortcutting, trapezoidal timing at 0.8).
 
 Every returned segment is executed in the twin, in-process (``pomona.sim.judge.execute`` on a
 ``pomona.sim.world.World`` of the scene: sub-steps of at most 2 mm rad per joint, every contact
@@ -118,7 +118,7 @@ def _configs():
     from pomona.services.planner.core import PlannerConfig
 
     return {"planner": PlannerConfig(), "baseline": PlannerConfig(simplify=False, direct_first=False,
-                                                                   timing="trapezoid")}
+                                                                   timing="trapezoid", ompl_range_rad=None)}
 
 
 def run(seeds: list[int], max_apples: int | None = None, judge_on: bool = True, progress: bool = True,

@@ -71,6 +71,10 @@ class PlannerConfig:
     leaf_weight_s: float = 0.25  # soft cost: a leaf voxel at a pre-grasp counts like this much motion time
     n_ik_random_seeds: int = 12
     simplify: bool = True  # shorten OMPL paths (shortcuts, pulled taut; off for the thesis baseline)
+    # the planner's tree step (rad, joint-space distance; None: OMPL's default, a fifth of the space's extent,
+    # 2.55 rad here): 1.0 took 0.80x the time on the 98 OMPL plans of seeds 1000-1029 and planned 1026/16,
+    # which the default could not in 5 s (docs/BENCHMARKS.md, Planner, session 26)
+    ompl_range_rad: float | None = 1.0
     direct_first: bool = True  # try the straight joint-space edge before calling OMPL
     timing: str = "optimal"  # optimal (per-edge optimal / TOPP-RA) | trapezoid (thesis baseline)
     topp_engine: str = "pomona"  # TOPP-RA by services/planner/topp.py, or "toppra" (the package; same result, slower)
@@ -120,6 +124,9 @@ class PlannerConfig:
             raise ValueError(f"tight_rolls: expected 0 or an int in [2, 64], got {self.tight_rolls!r}")
         if not (isinstance(self.tight_random_seeds, int) and self.tight_random_seeds >= 0):
             raise ValueError(f"tight_random_seeds: expected an int >= 0, got {self.tight_random_seeds!r}")
+        if self.ompl_range_rad is not None and not (np.isfinite(self.ompl_range_rad) and self.ompl_range_rad > 0):
+            raise ValueError(f"ompl_range_rad: expected None or a positive joint-space distance (rad), "
+                             f"got {self.ompl_range_rad!r}")
         if not (np.isfinite(self.brush_gap_m) and self.brush_gap_m >= self.cluster_gap_m):
             raise ValueError(f"brush_gap_m: expected a gap (m) of at least cluster_gap_m = {self.cluster_gap_m}, "
                              f"got {self.brush_gap_m!r}")
@@ -386,7 +393,8 @@ class Planner:
             raise PlanFailure(PlanError.TIMEOUT, "no time left for OMPL", problem)
         try:
             res = plan_joint_path(checker, q0, q1, req.planner, left, cfg.simplify,
-                                  seed=zlib.crc32(req.request_id.encode()) % 100000, problem=problem)
+                                  seed=zlib.crc32(req.request_id.encode()) % 100000, problem=problem,
+                                  range_rad=cfg.ompl_range_rad)
         except PlanningFailed as exc:
             raise PlanFailure(PlanError.TIMEOUT if exc.timeout else PlanError.NO_PATH, str(exc), problem) from exc
         info["ompl"] = info.get("ompl", 0) + 1

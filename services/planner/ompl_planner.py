@@ -67,8 +67,11 @@ PARTIAL_SHORTCUT_TRIES = 8
 
 
 def plan_joint_path(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.ndarray, planner: str = "RRTConnect",
-                    timeout_s: float = 1.0, simplify: bool = True, seed: int = 0, problem: object = None
-                    ) -> OmplResult:
+                    timeout_s: float = 1.0, simplify: bool = True, seed: int = 0, problem: object = None,
+                    range_rad: float | None = None) -> OmplResult:
+    """A collision-free joint path from ``q_start`` to ``q_goal`` by ``planner`` within ``timeout_s``,
+    shortened when ``simplify``; ``range_rad``: the longest edge a tree extension adds (joint-space
+    distance, for the planners that have one; None: OMPL's default, a fifth of the space's extent)."""
     global _LOG_SET
     if not _LOG_SET:  # OMPL's RNG can be seeded only before its first use in the process
         ou.setLogLevel(ou.LOG_ERROR)
@@ -76,6 +79,8 @@ def plan_joint_path(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.n
         _LOG_SET = True
     if planner not in PLANNERS:
         raise ValueError(f"unknown planner {planner!r}; expected one of {sorted(PLANNERS)}")
+    if range_rad is not None and not (np.isfinite(range_rad) and range_rad > 0):
+        raise ValueError(f"range_rad: expected None or a positive joint-space distance (rad), got {range_rad!r}")
     space = ob.RealVectorStateSpace(6)
     bounds = ob.RealVectorBounds(6)
     for i in range(6):
@@ -91,7 +96,10 @@ def plan_joint_path(checker: CollisionChecker, q_start: np.ndarray, q_goal: np.n
     _set(start, q_start)
     _set(goal, q_goal)
     ss.setStartAndGoalStates(start, goal)
-    ss.setPlanner(PLANNERS[planner](si))
+    algo = PLANNERS[planner](si)
+    if range_rad is not None and hasattr(algo, "setRange"):
+        algo.setRange(float(range_rad))
+    ss.setPlanner(algo)
     t0 = time.perf_counter()
     status = ss.solve(timeout_s)
     solve_ms = (time.perf_counter() - t0) * 1e3
