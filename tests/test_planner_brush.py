@@ -147,3 +147,36 @@ def test_the_last_resort_reaches_an_apple_under_a_neighbour_with_more_seeds(scen
     touched = {int(c.rsplit("apple_", 1)[1]) for c in soft if "~apple_" in c}
     assert 10 in planner.soft_apples(30, True, True)
     assert touched <= set(planner.soft_apples(30, True, True)) | {30}
+
+
+def test_the_last_resort_reuses_the_tight_pass_ik_and_lines(scene, monkeypatch):
+    """The pre-grasp candidates and approach lines do not depend on the checker: the last resort gets the
+    tight pass's from the request's memo, so it solves no IK of its own and tracks no line twice."""
+    from pomona.services.planner import core
+
+    _, _, _, ps = scene
+    calls: list[int] = []
+    real = Planner._pregrasp_candidates
+
+    def counted(self, *args, **kwargs):
+        calls.append(1)
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(Planner, "_pregrasp_candidates", counted)
+    lines: list[bytes] = []
+    real_line = core.straight_line
+
+    def counted_line(ik, q, pre, grasp, **kwargs):
+        lines.append(q.tobytes() + grasp.approach_base.tobytes() + repr(kwargs).encode())
+        return real_line(ik, q, pre, grasp, **kwargs)
+
+    monkeypatch.setattr(core, "straight_line", counted_line)
+    req = PlanRequest("1002-17", Q_START, "apple", apple_id=AID, timeout_s=5.0)
+    assert isinstance(_solve(Planner(ps, PlannerConfig(brush_apples=False)), req), PlanFailure)
+    n_calls = len(calls)
+    calls.clear()
+    lines.clear()
+    res = _solve(Planner(ps), req)
+    assert not isinstance(res, PlanFailure) and res.info["brush"] == 1.0
+    assert len(calls) == n_calls > 0  # the usual search's and the tight pass's, none more
+    assert lines and len(set(lines)) == len(lines)  # every line tracked once in the request

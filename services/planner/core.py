@@ -480,14 +480,15 @@ class Planner:
             apple = self.scene.apples[target]
             if out_of_reach(IkTarget(apple.centre_base_m, apple.approach_base)):
                 raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id} is out of reach", problem)
+        memo: dict[tuple, object] = {}  # checker-free results (IK, lines) the last resort asks for again
         try:
-            paths = self._paths(problem, q0, target, held, label, info, deadline, brush=False)
+            paths = self._paths(problem, q0, target, held, label, info, deadline, False, memo)
         except PlanFailure as exc:
             if not (cfg.brush_apples and exc.error in BRUSH_RETRIED
                     and self.soft_apples(target, True, True) != self.soft_apples(target, target is not None, False)):
                 raise
             info["brush"] = 1.0
-            paths = self._paths(problem, q0, target, held, label, info, deadline, brush=True)
+            paths = self._paths(problem, q0, target, held, label, info, deadline, True, memo)
         tm["plan"] = (time.perf_counter() - t0) * 1e3
         t1 = time.perf_counter()
         segs: list[JointTrajectory] = []
@@ -510,10 +511,11 @@ class Planner:
         return PlanResult(segs, tm, info)
 
     def _paths(self, problem: PlanProblem, q0: np.ndarray, target: int | None, held: float, label: str,
-               info: dict[str, float], deadline: float, brush: bool
+               info: dict[str, float], deadline: float, brush: bool, memo: dict
                ) -> list[tuple[str, CollisionChecker, np.ndarray]]:
         """The named paths of a request, each with the checker that passed it (untimed); with ``brush``,
-        every apple but ``target`` is soft (``PlannerConfig.brush_apples``)."""
+        the apples near ``target`` are soft too (``PlannerConfig.brush_apples``). ``memo`` holds what does
+        not depend on the checker (IK solutions, approach lines), shared by the two calls of a request."""
         req, cfg = problem.request, problem.config
         chk = self.checker(target, held, cluster_soft=target is not None, brush=brush)
         prefix: list[tuple[str, CollisionChecker, np.ndarray]] = []
@@ -569,11 +571,11 @@ class Planner:
                 assert last is not None
                 raise last
         else:
-            paths = self._apple_paths(problem, chk, q0, seeds, info, deadline, brush)
+            paths = self._apple_paths(problem, chk, q0, seeds, info, deadline, brush, memo)
         return prefix + paths
 
     def _apple_paths(self, problem: PlanProblem, chk: CollisionChecker, q0: np.ndarray, seeds: list[np.ndarray],
-                     info: dict[str, float], deadline: float, brush: bool = False
+                     info: dict[str, float], deadline: float, brush: bool = False, memo: dict | None = None
                      ) -> list[tuple[str, CollisionChecker, np.ndarray]]:
         """To the pre-grasp, the approach line and the retreat. The search runs first as it always has;
         only if it finds nothing (every candidate collides, or no IK) does it run again with the tight
@@ -589,20 +591,22 @@ class Planner:
         if inside >= cfg.embedded_min_points:  # hard points in the apple's core: it is stuck in a branch or pole
             raise PlanFailure(PlanError.GOAL_IN_COLLISION,
                               f"apple {apple.apple_id} overlaps a hard obstacle ({inside} hard points inside it)", problem)
+        memo = {} if memo is None else memo
         if not brush:
             try:
-                return self._apple_search(problem, chk, q0, seeds, info, deadline, tight=False)
+                return self._apple_search(problem, chk, q0, seeds, info, deadline, False, False, memo)
             except PlanFailure as exc:
                 if not cfg.tight_pass or exc.error not in (PlanError.GOAL_IN_COLLISION, PlanError.NO_IK):
                     raise
             info["tight_pass"] = 1.0
-        return self._apple_search(problem, chk, q0, seeds, info, deadline, tight=cfg.tight_pass, brush=brush)
+        return self._apple_search(problem, chk, q0, seeds, info, deadline, cfg.tight_pass, brush, memo)
 
     def _apple_search(self, problem: PlanProblem, chk: CollisionChecker, q0: np.ndarray, seeds: list[np.ndarray],
-                      info: dict[str, float], deadline: float, tight: bool, brush: bool = False
+                      info: dict[str, float], deadline: float, tight: bool, brush: bool, memo: dict
                       ) -> list[tuple[str, CollisionChecker, np.ndarray]]:
         """One search over approach axes and pre-grasps (see ``_apple_paths``); ``tight`` for the second,
-        ``brush`` for the last resort (every other apple soft, as in ``chk``)."""
+        ``brush`` for the last resort (the apples near the target soft, as in ``chk``). The pre-grasp
+        candidates and approach lines go through ``memo`` (see ``_paths``)."""
         cfg, req = problem.config, problem.request
         apple = self.scene.apples[req.apple_id]
         line_chk = chk  # the apples near the target are soft for this whole harvest (see cluster_gap_m)
@@ -649,21 +653,12 @@ class Planner:
             pre = pregrasp_target(grasp, cfg.backoff_m)
             if out_of_reach(grasp) or out_of_reach(pre):
                 continue
-            any_roll = solve_many(self.ik, pre, seeds)
-            level = level_rolls(self.ik, pre, any_roll, q0, req.speed_scale)  # fingers closing level first
-            free_roll = [q for q in any_roll if all(np.abs(q - o).max() > 0.05 for o in level)]
-            found += level + free_roll  # (the next axes' seeds: the IK's solutions, not the rolls below)
-            if tight and cfg.tight_rolls:  # more rolls of each branch, counted as free rolls
-                free_roll += roll_variants(level + free_roll, cfg.tight_rolls)
-            sols = level + free_roll
+            ik_key = ("pre-grasps", tight, axis.tobytes(), np.stack(seeds).tobytes())
+            if ik_key not in memo:  # (the last resort asks the tight pass's questions again: answered once)
+                memo[ik_key] = self._pregrasp_candidates(cfg, pre, seeds, q0, req.speed_scale, tight)
+            sols, ik_found = memo[ik_key]
+            found += ik_found  # (the next axes' seeds: the IK's solutions, not the extra rolls)
             n_ik += len(sols)
-            # fastest pre-grasp first (the direct move's time under the velocity and acceleration limits; a free
-            # roll counts extra), lazily checked
-            if sols:  # (sols = level + free_roll: the first len(level) are the level ones)
-                qs = np.stack(sols)
-                cost = (timing.edge_durations_s(q0, qs, req.speed_scale) + cfg.leaf_weight_s * leaf_costs(self.scene, qs)
-                        + np.where(np.arange(len(sols)) < len(level), 0.0, cfg.free_roll_penalty_s))
-                sols = [sols[i] for i in np.argsort(cost, kind="stable")]
             # (pre-grasp, approach line, its checker, the retreat's), fastest first; the first one whose
             # direct edge from the start is free ends the search (the same pick as checking the direct
             # edges of the first three valid ones, with fewer checks)
@@ -675,7 +670,11 @@ class Planner:
                 if chk.in_collision(q_pre):
                     n_coll += 1
                     continue
-                line = straight_line(self.ik, q_pre, pre, grasp, max_halvings=cfg.line_max_halvings if tight else 0)
+                line_key = ("line", q_pre.tobytes(), axis.tobytes(), tight)
+                if line_key not in memo:
+                    memo[line_key] = straight_line(self.ik, q_pre, pre, grasp,
+                                                   max_halvings=cfg.line_max_halvings if tight else 0)
+                line = memo[line_key]
                 if line is None:
                     continue
                 a_chk = _first_free(line[::-1], line_chk, line_fine)  # apple end first: most hits are there
@@ -725,6 +724,27 @@ class Planner:
             raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id}: no IK for any pre-grasp "
                               f"within {cfg.approach_cone_deg:g} deg of the approach axis", problem)
         raise PlanFailure(PlanError.NO_IK, f"apple {apple.apple_id}: no IK along the approach line", problem)
+
+    def _pregrasp_candidates(self, cfg: PlannerConfig, pre: IkTarget, seeds: list[np.ndarray], q0: np.ndarray,
+                             speed_scale: float, tight: bool) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """The pre-grasps at ``pre`` from ``seeds``, cheapest first, and the IK's own solutions among them:
+        the level rolls (fingers closing level), the IK's other rolls and, in the tight pass, more rolls
+        of each branch (``tight_rolls``). The cost is the direct move's time from ``q0`` under the velocity
+        and acceleration limits, plus the leaf cost, plus ``free_roll_penalty_s`` for a roll that is not
+        level. No collision check: the same for every checker."""
+        any_roll = solve_many(self.ik, pre, seeds)
+        level = level_rolls(self.ik, pre, any_roll, q0, speed_scale)
+        free_roll = [q for q in any_roll if all(np.abs(q - o).max() > 0.05 for o in level)]
+        ik_found = level + free_roll
+        if tight and cfg.tight_rolls:  # more rolls of each branch, counted as free rolls
+            free_roll = free_roll + roll_variants(ik_found, cfg.tight_rolls)
+        sols = level + free_roll
+        if sols:  # (the first len(level) are the level ones)
+            qs = np.stack(sols)
+            cost = (timing.edge_durations_s(q0, qs, speed_scale) + cfg.leaf_weight_s * leaf_costs(self.scene, qs)
+                    + np.where(np.arange(len(sols)) < len(level), 0.0, cfg.free_roll_penalty_s))
+            sols = [sols[i] for i in np.argsort(cost, kind="stable")]
+        return sols, ik_found
 
     def _last_resort_axes(self, centre_base_m: np.ndarray, extra: list[np.ndarray],
                           tried: list[np.ndarray]) -> list[np.ndarray]:
