@@ -8,7 +8,7 @@ import itertools
 
 import numpy as np
 import pytest
-from planner_scenes import oracle_scene
+from planner_scenes import oracle_scene, twin_contacts
 from pomona.common import frames
 from pomona.common import robot as robot_lib
 from pomona.common.messages import AppleDetection, AppleList, PlanError, PlanRequest
@@ -29,20 +29,6 @@ def world():
     res = planner.solve(build_problem(PlanRequest("h", Q_START, "apple", apple_id=AID, timeout_s=30.0), ps,
                                       planner.config))
     return sc, clouds, apples, ps, planner, res
-
-
-def _twin_hard(sc, segments) -> list[str]:
-    from pomona.sim import judge as sim_judge
-    from pomona.sim.world import World
-
-    w = World(sc)
-    out = []
-    for seg in segments:
-        w.set_arm(seg.positions_rad[0])
-        j = sim_judge.execute(w, seg)
-        assert j.success, j.message
-        out += [f"{seg.label}:{c.link}~{c.object_name}" for c in j.contacts if c.hard]
-    return out
 
 
 def _over_box(ps, q, radius_m: float) -> bool:
@@ -67,7 +53,7 @@ def test_box_move_naming_no_apple_infers_the_held_one(world):
     np.testing.assert_allclose(box.segments[0].positions_rad[0], q_end)
     assert _over_box(ps, box.segments[-1].positions_rad[-1], r)
     assert timing.check_limits(box.segments[0], 0.8) == []
-    assert _twin_hard(sc, box.segments) == []
+    assert twin_contacts(sc, box.segments)[0] == []
     # a configuration far from every apple infers nothing
     assert planner.infer_held_apple(Q_START, r) is None
 
@@ -102,7 +88,7 @@ def test_box_move_steps_out_of_a_start_touching_an_apple(world):
     assert brushed.info["brush"] == 1.0 and [s.label for s in brushed.segments] == ["to_box"]
     np.testing.assert_allclose(brushed.segments[0].positions_rad[0], q_end)
     assert _over_box(ps2, brushed.segments[-1].positions_rad[-1], held.radius_m)
-    assert _twin_hard(sc, brushed.segments) == []
+    assert twin_contacts(sc, brushed.segments)[0] == []
     box = p2.solve(build_problem(req, ps2, p2.config))
     labels = [s.label for s in box.segments]
     assert labels == ["to_box_escape", "to_box"]
@@ -113,7 +99,7 @@ def test_box_move_steps_out_of_a_start_touching_an_apple(world):
     strict = p2.checker(AID, round(held.radius_m, 4), cluster_soft=True)
     assert not strict.in_collision(box.segments[1].positions_rad[0])
     assert _over_box(ps2, box.segments[-1].positions_rad[-1], held.radius_m)
-    assert _twin_hard(sc, box.segments) == []  # the extra apple is not in the twin; everything hard is
+    assert twin_contacts(sc, box.segments)[0] == []  # the extra apple is not in the twin; everything hard is
 
 
 def test_box_move_from_a_hard_collision_is_still_refused(world):

@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from planner_scenes import oracle_scene
+from planner_scenes import oracle_scene, twin_contacts
 from pomona.common.messages import PlanError, PlanRequest
 from pomona.services.planner.core import PlanFailure, Planner, PlannerConfig, build_problem
 from pomona.sim.generate import START_JOINTS_RAD
@@ -32,21 +32,6 @@ def _solve(planner: Planner, req: PlanRequest):
         return planner.solve(build_problem(req, planner.scene, planner.config))
     except PlanFailure as exc:
         return exc
-
-
-def _twin_contacts(sc, segments) -> tuple[list[str], list[str]]:
-    from pomona.sim import judge as sim_judge
-    from pomona.sim.world import World
-
-    w = World(sc)
-    hard, soft = [], []
-    for seg in segments:
-        w.set_arm(seg.positions_rad[0])
-        j = sim_judge.execute(w, seg)
-        assert j.success, j.message
-        for c in j.contacts:
-            (hard if c.hard else soft).append(f"{seg.label}:{c.link}~{c.object_name}")
-    return hard, soft
 
 
 def _gap(ps, a: int, b: int) -> float:
@@ -85,7 +70,7 @@ def test_the_last_resort_plans_it_brushing_only_apples_and_the_box_move_follows(
     box = _solve(planner, PlanRequest("1002-17-box", res.segments[-1].positions_rad[-1], "box", apple_id=AID,
                                       timeout_s=5.0))
     assert not isinstance(box, PlanFailure), box
-    hard, soft = _twin_contacts(sc, [*res.segments, *box.segments])
+    hard, soft = twin_contacts(sc, [*res.segments, *box.segments])
     assert hard == []
     # what it brushes are apples (and leaves), and only apples of the zone besides the target
     zone = set(planner.soft_apples(AID, True, True))
@@ -142,7 +127,7 @@ def test_the_last_resort_reaches_an_apple_under_a_neighbour_with_more_seeds(scen
     box = _solve(planner, PlanRequest("1002-30-box", res.segments[-1].positions_rad[-1], "box", apple_id=30,
                                       timeout_s=5.0))
     assert not isinstance(box, PlanFailure), box
-    hard, soft = _twin_contacts(sc, [*res.segments, *box.segments])
+    hard, soft = twin_contacts(sc, [*res.segments, *box.segments])
     assert hard == []
     touched = {int(c.rsplit("apple_", 1)[1]) for c in soft if "~apple_" in c}
     assert 10 in planner.soft_apples(30, True, True)

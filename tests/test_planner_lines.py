@@ -277,11 +277,9 @@ def test_roll_variants_equal_the_plain_loop(n_rolls):
 def test_the_tight_pass_tries_more_rolls():
     """Seed 1001, apple 13 (3.9 mm from a branch at the twin's best approach): every level and free roll
     of its pre-grasps meets the branch; one of the 45-degree rolls of the tight pass passes it."""
-    from planner_scenes import oracle_scene
+    from planner_scenes import oracle_scene, twin_contacts
     from pomona.common.messages import PlanRequest
     from pomona.services.planner.core import PlanFailure, build_problem
-    from pomona.sim import judge
-    from pomona.sim.world import World
 
     sc, _, _, ps = oracle_scene(1001)
     req = PlanRequest("1001-13", np.array(START_JOINTS_RAD), "apple", apple_id=13, timeout_s=5.0)
@@ -292,10 +290,7 @@ def test_the_tight_pass_tries_more_rolls():
     cfg = PlannerConfig(brush_apples=False)
     res = Planner(ps, cfg).solve(build_problem(req, ps, cfg))
     assert res.info["tight_pass"] == 1.0
-    w = World(sc)
-    for seg in res.segments:
-        w.set_arm(seg.positions_rad[0])
-        assert not judge.execute(w, seg).hard_contacts
+    assert twin_contacts(sc, res.segments)[0] == []
 
 
 @pytest.mark.parametrize("bad", [{"tight_rolls": 1}, {"tight_rolls": -2}, {"tight_random_seeds": -1}])

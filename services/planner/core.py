@@ -485,7 +485,7 @@ class Planner:
             paths = self._paths(problem, q0, target, held, label, info, deadline, False, memo)
         except PlanFailure as exc:
             if not (cfg.brush_apples and exc.error in BRUSH_RETRIED
-                    and self.soft_apples(target, True, True) != self.soft_apples(target, target is not None, False)):
+                    and self.soft_apples(target, True, True) != self.soft_apples(target, True, False)):
                 raise
             info["brush"] = 1.0
             paths = self._paths(problem, q0, target, held, label, info, deadline, True, memo)
@@ -575,7 +575,7 @@ class Planner:
         return prefix + paths
 
     def _apple_paths(self, problem: PlanProblem, chk: CollisionChecker, q0: np.ndarray, seeds: list[np.ndarray],
-                     info: dict[str, float], deadline: float, brush: bool = False, memo: dict | None = None
+                     info: dict[str, float], deadline: float, brush: bool, memo: dict
                      ) -> list[tuple[str, CollisionChecker, np.ndarray]]:
         """To the pre-grasp, the approach line and the retreat. The search runs first as it always has;
         only if it finds nothing (every candidate collides, or no IK) does it run again with the tight
@@ -591,7 +591,6 @@ class Planner:
         if inside >= cfg.embedded_min_points:  # hard points in the apple's core: it is stuck in a branch or pole
             raise PlanFailure(PlanError.GOAL_IN_COLLISION,
                               f"apple {apple.apple_id} overlaps a hard obstacle ({inside} hard points inside it)", problem)
-        memo = {} if memo is None else memo
         if not brush:
             try:
                 return self._apple_search(problem, chk, q0, seeds, info, deadline, False, False, memo)
